@@ -1,0 +1,243 @@
+"""Expert collection for the offline memory head: the expert acts, the *student* backbone embeds.
+
+As in the paper, the expert (here BabyAI-EB's privileged oracle, in the paper GPT-4o) is rolled out, every
+observation it saw is embedded by the student backbone (the frozen MLLM μ will sit on), and each step is
+labelled. Two label rules are stored side by side:
+
+- ``label_paper`` (default): positive if the expert's action was valid (``last_action_success``) or its episode
+  succeeded, else negative;
+- ``label_hindsight`` (ours): positive if the observation showed an object that a later valid action of the
+  episode targeted while that object was out of view, i.e. remembering this observation was needed.
+
+An expert that never fails gives almost no negatives under the paper's rule (GPT-4o succeeds ~57% of the time),
+so ``FallibleExpert`` replaces the expert's action by a uniformly random skill with probability ``p_random``.
+
+The buffer is a ``TensorDictReplayBuffer`` on ``LazyMemmapStorage`` holding tensors only (torchrl-0.14 notes §5:
+memmap storage corrupts per-row strings), with the text in a ``texts.jsonl`` side file, and torchrl's
+``PrioritizedSampler`` with priorities 1 / class frequency: class-balanced sampling.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, PrioritizedSampler, TensorDictReplayBuffer
+from tqdm import tqdm
+
+LABEL_RULES = ("paper", "hindsight")
+_TARGET = re.compile(r"^(?:navigate to|pick up|open|go through) the (\w+ \w+)$")
+
+
+class FallibleExpert:
+    """An expert that, with probability ``p_random`` per step, takes a uniformly random skill instead.
+
+    Args:
+        expert: anything with ``reset(env)``, ``act(env) -> str`` and ``update(info)``.
+
+    Keyword Args:
+        p_random: chance of a random skill per step.
+        seed: seeds the failures.
+    """
+
+    def __init__(self, expert: Any, *, p_random: float = 0.0, seed: int = 0) -> None:
+        if not 0.0 <= p_random <= 1.0:
+            raise ValueError(f"p_random must lie in [0, 1], got {p_random}")
+        self.expert = expert
+        self.p_random = p_random
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, env: Any) -> None:
+        self.expert.reset(env)
+
+    def act(self, env: Any) -> str:
+        action = self.expert.act(env)  # always asked, so the expert's own state stays in step with the env
+        if self._rng.random() < self.p_random:
+            skills = list(env.language_skill_set)
+            return skills[int(self._rng.integers(len(skills)))]
+        return action
+
+    def update(self, info: dict[str, Any]) -> None:
+        self.expert.update(info)
+
+
+def action_target(action: str) -> str | None:
+    """The object an action names (``"navigate to the red ball"`` → ``"red ball"``), if any."""
+    match = _TARGET.match(action)
+    return match.group(1) if match else None
+
+
+def label_episode(steps: list[dict[str, Any]], success: bool) -> tuple[list[float], list[float]]:
+    """Both label rules for one episode's steps (``visible``: names in view, ``action``, ``valid``)."""
+    paper = [float(step["valid"] or success) for step in steps]
+    hindsight = []
+    for t, step in enumerate(steps):
+        needed = any(
+            later["valid"]
+            and (target := action_target(later["action"])) is not None
+            and target in step["visible"]
+            and target not in later["visible"]
+            for later in steps[t + 1 :]
+        )
+        hindsight.append(float(needed))
+    return paper, hindsight
+
+
+class ExpertBuffer:
+    """Expert-labelled embeddings on disk, sampled class-balanced.
+
+    Args:
+        directory: where the buffer lives (``buffer/`` memmap storage, ``texts.jsonl``).
+
+    Keyword Args:
+        capacity: the most samples held.
+        batch_size: samples per ``sample()``.
+        label_key: ``"label_paper"`` or ``"label_hindsight"``: the label that is balanced and exposed as ``label``.
+    """
+
+    def __init__(
+        self, directory: str | Path, *, capacity: int = 200_000, batch_size: int = 256, label_key: str = "label_paper"
+    ) -> None:
+        self.directory = Path(directory)
+        self.capacity = capacity
+        self.batch_size = batch_size
+        self.label_key = label_key
+        self.storage = LazyMemmapStorage(capacity)
+        self.buffer = TensorDictReplayBuffer(
+            storage=self.storage,
+            sampler=PrioritizedSampler(capacity, alpha=1.0, beta=1.0),
+            batch_size=batch_size,
+        )
+
+    def __len__(self) -> int:
+        return len(self.buffer)
+
+    def extend(self, data: TensorDict, texts: Iterable[dict[str, Any]]) -> None:
+        self.buffer.extend(data)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        with open(self.directory / "texts.jsonl", "a") as f:
+            for row in texts:
+                f.write(json.dumps(row) + "\n")
+
+    def labels(self) -> torch.Tensor:
+        return self.storage[: len(self)][self.label_key].reshape(-1)
+
+    def balance(self) -> dict[str, float]:
+        """Set each sample's priority to 1 / (its class's frequency): balanced draws. Returns the class counts."""
+        labels = self.labels()
+        positives = float(labels.sum())
+        negatives = float(len(labels)) - positives
+        if positives == 0 or negatives == 0:
+            raise ValueError(
+                f"expert buffer has {positives:.0f} positive and {negatives:.0f} negative {self.label_key} samples; "
+                "both classes are needed: raise expert.p_random (more failures) or collect more episodes"
+            )
+        weights = torch.where(labels > 0.5, 1.0 / positives, 1.0 / negatives)
+        self.buffer.update_priority(torch.arange(len(labels)), weights)
+        return {"positives": positives, "negatives": negatives}
+
+    def sample(self) -> TensorDict:
+        batch = self.buffer.sample()
+        batch["label"] = batch[self.label_key]
+        return batch
+
+    def save(self) -> None:
+        self.storage.dumps(self.directory / "buffer")
+
+    @classmethod
+    def load(cls, directory: str | Path, **kwargs: Any) -> ExpertBuffer:
+        directory = Path(directory)
+        if not (directory / "buffer" / "storage_metadata.json").is_file():
+            raise FileNotFoundError(
+                f"no expert buffer under {directory}: expected {directory / 'buffer'} written by ExpertBuffer.save; "
+                "run the 'expert' stage first (stage=expert)"
+            )
+        buffer = cls(directory, **kwargs)
+        buffer.storage.loads(directory / "buffer")
+        return buffer
+
+
+def collect_expert_episodes(
+    env: Any,
+    expert: Any,
+    backbone: Any,
+    *,
+    num_episodes: int,
+    episodes: Literal["sequential", "random"] = "random",
+    seed: int = 0,
+    episode_offset: int = 0,
+    subset_id: int = 0,
+    progress: bool = False,
+) -> tuple[TensorDict, list[dict[str, Any]], dict[str, float]]:
+    """Roll out ``expert`` for ``num_episodes`` on ``env`` and label every step.
+
+    Returns:
+        a flat TensorDict (``embedding`` (N, D), ``label_paper`` / ``label_hindsight`` / ``valid`` (N, 1),
+        ``episode_id`` / ``step`` / ``subset_id`` (N, 1)), the matching text rows, and summary statistics.
+    """
+    rng = np.random.default_rng(seed)
+    rows: list[dict[str, Any]] = []
+    embeddings: list[torch.Tensor] = []
+    successes = 0
+    for e in tqdm(range(num_episodes), desc="expert", disable=not progress, leave=False):
+        index = e % env.number_of_episodes if episodes == "sequential" else int(rng.integers(env.number_of_episodes))
+        observation = env.reset(episode_index=index)
+        expert.reset(env)
+        instruction = env.episode_language_instruction
+        steps, done, info = [], False, {"task_success": 0.0}
+        while not done:
+            action = expert.act(env)
+            with torch.no_grad():
+                embeddings.append(backbone.embed(observation, instruction).float())
+            next_observation, _, done, info = env.step(action)
+            expert.update(info)
+            steps.append(
+                {
+                    "visible": {obj["name"] for obj in observation.get("objects", ())},
+                    "action": action,
+                    "valid": bool(info["last_action_success"]),
+                    "feedback": info["env_feedback"],
+                    "description": observation.get("description", ""),
+                }
+            )
+            observation = next_observation
+        success = bool(info["task_success"])
+        successes += success
+        paper, hindsight = label_episode(steps, success)
+        for t, step in enumerate(steps):
+            rows.append(
+                {
+                    "episode_id": episode_offset + e,
+                    "episode_index": index,
+                    "step": t,
+                    "subset_id": subset_id,
+                    "instruction": instruction,
+                    "description": step["description"],
+                    "action": step["action"],
+                    "feedback": step["feedback"],
+                    "valid": step["valid"],
+                    "episode_success": success,
+                    "label_paper": paper[t],
+                    "label_hindsight": hindsight[t],
+                }
+            )
+    n = len(rows)
+    column = lambda key, dtype=torch.float32: torch.tensor([[float(r[key])] for r in rows], dtype=dtype)  # noqa: E731
+    data = TensorDict(
+        embedding=torch.stack(embeddings) if embeddings else torch.zeros(0, backbone.embedding_dim),
+        label_paper=column("label_paper"),
+        label_hindsight=column("label_hindsight"),
+        valid=column("valid"),
+        episode_id=column("episode_id", torch.int64),
+        step=column("step", torch.int64),
+        subset_id=column("subset_id", torch.int64),
+        batch_size=[n],
+    )
+    stats = {"episodes": float(num_episodes), "success": successes / max(1, num_episodes), "samples": float(n)}
+    return data, rows, stats

@@ -1,0 +1,60 @@
+"""The frozen agent ("backbone") contract: the MLLM M of the paper, or a CPU stand-in for it.
+
+Per env step a backbone does two jobs on the current observation O_c, the instruction I and the context c:
+``a = M_a(O_c, I, c)`` (a response in EmbodiedBench's JSON shape, decoded by action *name*) and the embedding
+of O_c that the memory head μ reads. ``act_and_embed`` does both for a batch of B episodes at once, so a real
+MLLM can serve them with one batched prefill (the embedding comes from that same prefill).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+
+from memctrl.memory import MemoryEntry
+
+# EmbodiedBench's response keys (vlm_generation_guide); executable_plan items are {"action_id", "action_name"}.
+RESPONSE_KEYS = ("visual_state_description", "reasoning_and_reflection", "language_plan", "executable_plan")
+
+
+@runtime_checkable
+class Backbone(Protocol):
+    """What ``MemoryControlEnv`` needs from a frozen agent.
+
+    Attributes:
+        embedding_dim: D, the size of the embedding the memory head reads.
+    """
+
+    embedding_dim: int
+
+    def embed(self, observation: dict[str, Any], instruction: str) -> torch.Tensor:
+        """The ``(D,)`` embedding of one observation under one instruction."""
+        ...
+
+    def act(
+        self,
+        observation: dict[str, Any],
+        instruction: str,
+        context: Sequence[MemoryEntry],
+        action_names: Sequence[str],
+    ) -> str:
+        """The raw response text (EmbodiedBench JSON) for one episode; decode it with ``decode_plan``."""
+        ...
+
+    def act_and_embed(
+        self,
+        observations: Sequence[dict[str, Any]],
+        instructions: Sequence[str],
+        contexts: Sequence[Sequence[MemoryEntry]],
+        action_names: Sequence[Sequence[str]],
+    ) -> tuple[list[str], torch.Tensor]:
+        """Responses for B episodes and their ``(B, D)`` embeddings, from one (batched) forward."""
+        ...
+
+    def should_keep(
+        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
+    ) -> bool:
+        """The μ_Simple baseline: the agent itself says whether to keep the current observation."""
+        ...

@@ -1,0 +1,107 @@
+"""A frozen, deterministic encoder of an observation and an instruction: the CPU planner's "embedding".
+
+It stands in for an MLLM's pooled hidden state so that μ can be trained on a CPU. Features (240 of them):
+
+- the view: which (colour, type) objects are visible, door states, and a histogram of the 7×7 symbolic grid;
+- what the agent carries;
+- the instruction: the (colour, type) pairs, lone types and lone colours it mentions, plus a hashed word bag;
+- the description: a hashed word bag;
+- whether this is the episode's first observation.
+
+The feature vector is zero-padded to ``embedding_dim`` and rotated by a fixed random orthogonal matrix (seeded),
+so the embedding is dense like a real model's while losing nothing: an MLP can learn whatever the features hold.
+"""
+
+from __future__ import annotations
+
+import re
+import zlib
+from typing import Any
+
+import numpy as np
+import torch
+
+COLORS = ("blue", "green", "grey", "purple", "red", "yellow")  # minigrid.core.constants.COLOR_NAMES
+TYPES = ("ball", "box", "key", "door")
+DOOR_STATES = ("open", "closed", "locked")
+N_GRID_TYPES = 11  # minigrid.core.constants.OBJECT_TO_IDX
+HASH_BUCKETS = 64
+_PAIR = re.compile(r"\b(" + "|".join(COLORS) + r") (" + "|".join(TYPES) + r")s?\b")
+_WORD = re.compile(r"[a-z]+")
+N_FEATURES = 24 + 18 + 24 + 24 + 4 + 6 + HASH_BUCKETS + HASH_BUCKETS + N_GRID_TYPES + 1
+
+
+def _pair_index(color: str, kind: str) -> int:
+    return COLORS.index(color) * len(TYPES) + TYPES.index(kind)
+
+
+def _hash_bag(text: str) -> np.ndarray:
+    bag = np.zeros(HASH_BUCKETS, dtype=np.float32)
+    for word in _WORD.findall(text.lower()):
+        bag[zlib.crc32(word.encode()) % HASH_BUCKETS] += 1.0  # crc32: stable across processes
+    return bag / max(1.0, float(np.linalg.norm(bag)))
+
+
+class ObservationEncoder:
+    """``(observation, instruction) -> (D,)`` float tensor; frozen (no parameters), deterministic.
+
+    Args:
+        embedding_dim: D; at least the number of features (240).
+
+    Keyword Args:
+        seed: seed of the fixed orthogonal rotation.
+    """
+
+    def __init__(self, embedding_dim: int = 256, *, seed: int = 0) -> None:
+        if embedding_dim < N_FEATURES:
+            raise ValueError(f"embedding_dim must be >= {N_FEATURES} (the number of features), got {embedding_dim}")
+        self.embedding_dim = embedding_dim
+        gaussian = np.random.default_rng(seed).standard_normal((embedding_dim, embedding_dim))
+        q, _ = np.linalg.qr(gaussian)
+        self._rotation = q.astype(np.float32)  # (D, D), orthogonal
+        self._instruction_cache: dict[str, np.ndarray] = {}
+
+    def features(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
+        """The unrotated ``(N_FEATURES,)`` feature vector."""
+        view = np.zeros(24, dtype=np.float32)
+        doors = np.zeros((len(COLORS), len(DOOR_STATES)), dtype=np.float32)
+        for obj in observation.get("objects", ()):
+            if obj["color"] in COLORS and obj["type"] in TYPES:
+                view[_pair_index(obj["color"], obj["type"])] = 1.0
+                if obj["type"] == "door" and obj.get("state") in DOOR_STATES:
+                    doors[COLORS.index(obj["color"]), DOOR_STATES.index(obj["state"])] = 1.0
+        carrying = np.zeros(24, dtype=np.float32)
+        if held := observation.get("carrying"):
+            color, _, kind = held.partition(" ")
+            if color in COLORS and kind in TYPES:
+                carrying[_pair_index(color, kind)] = 1.0
+        grid = np.zeros(N_GRID_TYPES, dtype=np.float32)
+        if (symbolic := observation.get("symbolic")) is not None:
+            grid = np.bincount(np.asarray(symbolic)[..., 0].ravel(), minlength=N_GRID_TYPES)[:N_GRID_TYPES]
+            grid = grid.astype(np.float32) / max(1, np.asarray(symbolic)[..., 0].size)
+        first = np.array([float(observation.get("env_step", 1) == 0)], dtype=np.float32)
+        return np.concatenate(
+            [view, doors.ravel(), carrying, self._instruction_features(instruction),
+             _hash_bag(observation.get("description", "")), grid, first]
+        )
+
+    def _instruction_features(self, instruction: str) -> np.ndarray:
+        # (24 + 4 + 6 + 64,); instructions repeat for a whole episode, so cache them.
+        if (cached := self._instruction_cache.get(instruction)) is not None:
+            return cached
+        text = instruction.lower()
+        pairs = np.zeros(24, dtype=np.float32)
+        for color, kind in _PAIR.findall(text):
+            pairs[_pair_index(color, kind)] = 1.0
+        words = set(_WORD.findall(text))
+        kinds = np.array([float(k in words or k + "s" in words) for k in TYPES], dtype=np.float32)
+        colors = np.array([float(c in words) for c in COLORS], dtype=np.float32)
+        out = np.concatenate([pairs, kinds, colors, _hash_bag(text)])
+        if len(self._instruction_cache) < 10_000:
+            self._instruction_cache[instruction] = out
+        return out
+
+    def __call__(self, observation: dict[str, Any], instruction: str) -> torch.Tensor:
+        padded = np.zeros(self.embedding_dim, dtype=np.float32)
+        padded[:N_FEATURES] = self.features(observation, instruction)
+        return torch.from_numpy(self._rotation @ padded)  # (D,)

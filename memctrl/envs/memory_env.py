@@ -1,0 +1,266 @@
+"""``MemoryControlEnv``: the memory-control MDP of MemCtrl as a batched torchrl ``EnvBase``.
+
+Each of the B sub-episodes wraps an embodied env, the shared frozen backbone and a memory bank C. At time t the
+observation is the backbone's embedding of O_c (plus its description as non-tensor data) and the action is
+b ∈ {0, 1}. Inside ``_step``, for every sub-episode:
+
+1. the agent's response to O_c under the context c = F(C, I) (computed when O_c arrived) is decoded by action
+   name into a; an empty or unreadable plan is an invalid action, handed to the env as such;
+2. the embodied env executes a, told what the context holds (BabyAI-EB's memory rule);
+3. ``update_memory`` applies C' = C ∪ {(O_c, a)} iff b = 1;
+4. the reward is ``paper_reward``: R = w_r · r + w_v · 1[a valid] (the paper's R = r + 1[a ∈ A]).
+
+Then one batched ``act_and_embed`` over the still-running sub-episodes gives the next observations' responses and
+embeddings, so a real MLLM runs one prefill per env step for both a and μ's input. Two more observation keys let
+the baselines be plain policies: ``max_similarity`` (cosine similarity of the embedding to the closest kept
+entry, for the novelty gate) and ``agent_keep`` (the agent's own yes/no, for μ_Simple; computed only when
+``ask_agent_keep``). The final observation of an episode carries a zero embedding: nothing reads it (returns are
+Monte-Carlo over complete episodes).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
+from torchrl.data import Binary, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from memctrl.backbones.base import Backbone
+from memctrl.backbones.decoding import decode_plan
+from memctrl.memory import MemoryBank, MemoryEntry, update_memory
+
+EMPTY_PLAN = ""  # handed to the embodied env when no valid action could be decoded: an invalid action
+
+
+def paper_reward(
+    task_success: float, action_valid: float, *, success_weight: float = 1.0, valid_weight: float = 1.0
+) -> float:
+    """The paper's reward ``R(r, a) = r + 1[a ∈ A]``, each term weighted."""
+    return success_weight * task_success + valid_weight * action_valid
+
+
+class MemoryControlEnv(EnvBase):
+    """Batched memory-control env: action b (keep the current observation?), observation the embedding.
+
+    Args:
+        envs: B embodied envs (``BabyAIEBEnv`` or an EmbodiedBench adapter), one per sub-episode.
+        backbone: the frozen agent, shared by all sub-episodes.
+
+    Keyword Args:
+        horizon: the most memory entries handed to the agent (``None``: unlimited).
+        episodes: ``"sequential"`` plays episode 0, 1, 2, … across the batch (evaluation);
+            ``"random"`` draws episode indices from a seeded generator (training).
+        memory_rule: tell the embodied env what the context holds (BabyAI-EB's rule that one can only navigate
+            to what one has seen); ``False`` hands it nothing and the rule is off.
+        ask_agent_keep: compute ``agent_keep`` (one extra agent call per step; only μ_Simple needs it).
+        success_weight, valid_weight: the reward weights.
+        seed: seeds the random episode order.
+
+    Examples:
+        >>> from memctrl.envs import BabyAIEBEnv
+        >>> from memctrl.backbones.planner import PlannerBackbone
+        >>> env = MemoryControlEnv([BabyAIEBEnv(render=False) for _ in range(2)], PlannerBackbone(), horizon=4)
+        >>> env.rollout(3)["embedding"].shape
+        torch.Size([2, 3, 256])
+    """
+
+    def __init__(
+        self,
+        envs: Sequence[Any],
+        backbone: Backbone,
+        *,
+        horizon: int | None = None,
+        episodes: Literal["sequential", "random"] = "random",
+        memory_rule: bool = True,
+        ask_agent_keep: bool = False,
+        success_weight: float = 1.0,
+        valid_weight: float = 1.0,
+        seed: int = 0,
+    ) -> None:
+        if episodes not in ("sequential", "random"):
+            raise ValueError(f"episodes must be 'sequential' or 'random', got {episodes!r}")
+        if not envs:
+            raise ValueError("MemoryControlEnv needs at least one embodied env")
+        batch = len(envs)
+        super().__init__(batch_size=torch.Size([batch]))
+        self.envs = list(envs)
+        self.backbone = backbone
+        self.banks = [MemoryBank(horizon) for _ in envs]
+        self.episodes = episodes
+        self.memory_rule = memory_rule
+        self.ask_agent_keep = ask_agent_keep
+        self.success_weight = success_weight
+        self.valid_weight = valid_weight
+        self._rng = np.random.default_rng(seed)
+        self._next_episode = 0
+        dim = backbone.embedding_dim
+        self._observations: list[dict[str, Any] | None] = [None] * batch
+        self._responses: list[str] = [EMPTY_PLAN] * batch
+        self._state = TensorDict(
+            embedding=torch.zeros(batch, dim),
+            max_similarity=torch.full((batch, 1), -1.0),
+            agent_keep=torch.zeros(batch, 1),
+            episode_index=torch.zeros(batch, 1, dtype=torch.int64),
+            task_success=torch.zeros(batch, 1),
+            action_valid=torch.ones(batch, 1),
+            batch_size=[batch],
+        )
+        self._descriptions = [""] * batch
+        self.observation_spec = Composite(
+            embedding=Unbounded((batch, dim)),
+            max_similarity=Unbounded((batch, 1)),
+            agent_keep=Unbounded((batch, 1)),
+            episode_index=Unbounded((batch, 1), dtype=torch.int64),
+            task_success=Unbounded((batch, 1)),
+            action_valid=Unbounded((batch, 1)),
+            description=NonTensor(shape=(batch,), example_data=""),
+            shape=(batch,),
+        )
+        self.action_spec = Binary(n=1, shape=(batch, 1), dtype=torch.float32)
+        self.reward_spec = Unbounded((batch, 1))
+
+    @classmethod
+    def from_config(
+        cls,
+        cfg: Any,
+        *,
+        backbone: Backbone | None = None,
+        eval_set: str | Sequence[str] | None = None,
+        split: str | None = None,
+        episodes: Literal["sequential", "random"] | None = None,
+        ask_agent_keep: bool = False,
+        num_envs: int | None = None,
+        make_env: Callable[..., Any] | None = None,
+    ) -> MemoryControlEnv:
+        """Build from a composed config (``cfg.env``, ``cfg.backbone``, ``cfg.memory``, ``cfg.reward``).
+
+        Keyword arguments override the config: the subset (a list spreads the sub-episodes over several
+        subsets, round-robin), the split, the episode order and the batch size.
+        """
+        from memctrl.backbones import make_backbone
+        from memctrl.envs.factory import make_embodied_env
+
+        make_env = make_env or make_embodied_env
+        split = split or cfg.env.split
+        eval_sets = [eval_set or cfg.env.eval_set] if isinstance(eval_set, str | None) else list(eval_set)
+        num_envs = num_envs or cfg.env.num_envs
+        envs = [make_env(cfg.env, eval_set=eval_sets[k % len(eval_sets)], split=split) for k in range(num_envs)]
+        return cls(
+            envs,
+            backbone if backbone is not None else make_backbone(cfg.backbone),
+            horizon=cfg.memory.horizon,
+            episodes=episodes or ("sequential" if split == "eval" else "random"),
+            memory_rule=cfg.env.memory_rule,
+            ask_agent_keep=ask_agent_keep,
+            success_weight=cfg.reward.success_weight,
+            valid_weight=cfg.reward.valid_weight,
+            seed=cfg.seed,
+        )
+
+    # -- torchrl hooks ---------------------------------------------------------------------------------------
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        if tensordict is not None and "_reset" in tensordict.keys():
+            indices = tensordict["_reset"].reshape(-1).nonzero().squeeze(-1).tolist()
+        else:
+            indices = list(range(self.batch_size[0]))
+        for k in indices:
+            index = self._pick_episode(k)
+            self._observations[k] = self.envs[k].reset(episode_index=index)
+            self.banks[k].clear()
+            self._state["episode_index"][k] = index
+            self._state["task_success"][k] = 0.0
+            self._state["action_valid"][k] = 1.0
+        self._refresh(indices)
+        return self._output()
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keep = tensordict["action"].reshape(-1) > 0.5  # (B,)
+        batch = self.batch_size[0]
+        reward = torch.zeros(batch, 1)
+        done = torch.zeros(batch, 1, dtype=torch.bool)
+        running = []
+        for k in range(batch):
+            env, bank, observation = self.envs[k], self.banks[k], self._observations[k]
+            plan = decode_plan(self._responses[k], list(env.language_skill_set))
+            action = plan[0] if plan else EMPTY_PLAN
+            context = [entry.observation for entry in bank.context()] if self.memory_rule else None
+            next_observation, _, env_done, info = env.step(action, reasoning=self._responses[k], context=context)
+            valid = float(info["last_action_success"])
+            entry = MemoryEntry(
+                observation=observation,
+                action=action,
+                feedback=info["env_feedback"],
+                step=int(observation.get("env_step", 0)),
+                embedding=self._state["embedding"][k].clone(),
+                success=bool(valid),
+            )
+            update_memory(bank, entry, bool(keep[k]))
+            success = float(info["task_success"])
+            reward[k] = paper_reward(
+                success, valid, success_weight=self.success_weight, valid_weight=self.valid_weight
+            )
+            self._state["task_success"][k] = success
+            self._state["action_valid"][k] = valid
+            self._observations[k] = next_observation
+            done[k] = bool(env_done)
+            if not env_done:
+                running.append(k)
+        for k in set(range(batch)) - set(running):
+            self._state["embedding"][k] = 0.0
+            self._descriptions[k] = self._observations[k].get("description", "")
+        self._refresh(running)
+        out = self._output()
+        out.update({"reward": reward, "done": done, "terminated": done.clone()})
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._next_episode = 0
+
+    # -- helpers ---------------------------------------------------------------------------------------------
+
+    def _pick_episode(self, k: int) -> int:
+        n = int(self.envs[k].number_of_episodes)
+        if self.episodes == "random":
+            return int(self._rng.integers(n))
+        index = self._next_episode % n
+        self._next_episode += 1
+        return index
+
+    def _refresh(self, indices: Sequence[int]) -> None:
+        """One batched agent call for the sub-episodes in ``indices``: responses, embeddings, gate inputs."""
+        if not indices:
+            return
+        observations = [self._observations[k] for k in indices]
+        instructions = [self.envs[k].episode_language_instruction for k in indices]
+        contexts = [self.banks[k].context() for k in indices]
+        actions = [list(self.envs[k].language_skill_set) for k in indices]
+        with torch.no_grad():
+            responses, embeddings = self.backbone.act_and_embed(observations, instructions, contexts, actions)
+        for row, k in enumerate(indices):
+            self._responses[k] = responses[row]
+            embedding = embeddings[row].float()
+            self._state["embedding"][k] = embedding
+            self._state["max_similarity"][k] = _max_cosine(embedding, self.banks[k])
+            self._descriptions[k] = observations[row].get("description", "")
+            if self.ask_agent_keep:
+                keep = self.backbone.should_keep(observations[row], instructions[row], contexts[row])
+                self._state["agent_keep"][k] = float(keep)
+
+    def _output(self) -> TensorDictBase:
+        out = self._state.clone()
+        out["description"] = NonTensorStack(*self._descriptions)
+        return out
+
+
+def _max_cosine(embedding: torch.Tensor, bank: MemoryBank) -> float:
+    """Cosine similarity of ``embedding`` (D,) to the closest kept entry of C; -1 when C is empty."""
+    kept = [entry.embedding for entry in bank if entry.embedding is not None]
+    if not kept:
+        return -1.0
+    return float(torch.nn.functional.cosine_similarity(torch.stack(kept), embedding[None], dim=-1).max())

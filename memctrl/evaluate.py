@@ -1,0 +1,95 @@
+"""Evaluate gates (none, complete, simple, μ heads, random, novelty) on BabyAI-EB's (or EmbodiedBench's) subsets.
+
+``python -m memctrl.evaluate output_dir=runs/x`` evaluates the heads saved under ``runs/x/heads`` and every
+baseline; ``eval.methods=[none,complete]`` or ``eval.head=path/to/head`` narrows it down. The same functions
+serve the ``eval`` stage of ``python -m memctrl.train``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from tensordict.nn import TensorDictModule
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm import tqdm
+
+from memctrl.backbones.base import Backbone
+from memctrl.envs.memory_env import MemoryControlEnv
+from memctrl.metrics import EpisodeRecord
+
+
+def evaluate_gate(
+    cfg: Any,
+    gate: TensorDictModule,
+    backbone: Backbone,
+    *,
+    subsets: Sequence[str],
+    num_episodes: int,
+    ask_agent_keep: bool = False,
+    desc: str = "eval",
+) -> list[EpisodeRecord]:
+    """Play the first ``num_episodes`` eval episodes of every subset with ``gate`` deciding b (deterministic).
+
+    The horizon is ``cfg.memory.horizon``. Each episode index is counted once; sub-episodes that wrap past the
+    last index are dropped.
+    """
+    records: list[EpisodeRecord] = []
+    for subset in subsets:
+        env = MemoryControlEnv.from_config(
+            cfg,
+            backbone=backbone,
+            eval_set=subset,
+            split="eval",
+            episodes="sequential",
+            ask_agent_keep=ask_agent_keep,
+            num_envs=min(cfg.eval.num_envs, num_episodes),
+        )
+        records.extend(_play(env, gate, subset, num_episodes, desc=f"{desc}/{subset}", progress=cfg.progress))
+        env.close()
+    return records
+
+
+def _play(
+    env: MemoryControlEnv, gate: TensorDictModule, subset: str, num_episodes: int, *, desc: str, progress: bool
+) -> list[EpisodeRecord]:
+    batch = env.batch_size[0]
+    done_episodes: dict[int, EpisodeRecord] = {}
+    steps, kept, invalid = [0] * batch, [0] * batch, [0] * batch
+    bar = tqdm(total=num_episodes, desc=desc, disable=not progress, leave=False)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        while len(done_episodes) < num_episodes:
+            td = gate(td)
+            td, td_next = env.step_and_maybe_reset(td)
+            nxt = td["next"]
+            for k in range(batch):
+                steps[k] += 1
+                kept[k] += int(td["action"][k].item() > 0.5)
+                invalid[k] += int(nxt["action_valid"][k].item() < 0.5)
+                if nxt["done"][k].item():
+                    index = int(td["episode_index"][k].item())
+                    if index < num_episodes and index not in done_episodes:
+                        done_episodes[index] = EpisodeRecord(
+                            subset, index, bool(nxt["task_success"][k].item() > 0.5), steps[k], kept[k], invalid[k]
+                        )
+                        bar.update(1)
+                    steps[k] = kept[k] = invalid[k] = 0
+            td = td_next
+    bar.close()
+    return [done_episodes[i] for i in sorted(done_episodes)]
+
+
+@hydra.main(config_path="../configs", config_name="default", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    from memctrl.train import evaluate_methods, validate_config
+
+    validate_config(cfg)
+    evaluate_methods(cfg)
+
+
+if __name__ == "__main__":
+    main()

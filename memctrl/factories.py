@@ -1,0 +1,87 @@
+"""Small ``make_*`` factories and config validation for ``memctrl.train`` (sota-implementations style)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from memctrl.backbones import BACKBONE_KINDS
+from memctrl.envs.factory import ENV_KINDS
+
+STAGES = ("all", "expert", "offline", "online", "eval")
+EXPERT_KINDS = ("oracle", "openai", "hf")
+LABELS = ("paper", "hindsight")
+LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "")
+METHODS = (
+    "none", "complete", "simple", "head_offline", "head_rl", "head_hindsight",
+    "random_offline", "random_rl", "random_hindsight", "novelty",
+)  # fmt: skip
+
+
+def _choice(value: Any, valid: tuple, name: str) -> None:
+    if value not in valid:
+        raise ValueError(f"{name}={value!r} is not valid; choose one of {list(valid)}")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Fail at start-up, naming the valid choices, on any unknown choice or impossible value."""
+    from memctrl.envs import SUBSETS
+
+    _choice(cfg.stage, STAGES, "stage")
+    _choice(cfg.env.kind, ENV_KINDS, "env.kind")
+    _choice(cfg.backbone.kind, BACKBONE_KINDS, "backbone.kind")
+    _choice(cfg.expert.kind, EXPERT_KINDS, "expert.kind")
+    _choice(cfg.expert.labels, LABELS, "expert.labels")
+    _choice(cfg.logger.backend, LOGGER_BACKENDS, "logger.backend")
+    _choice(cfg.online.baseline, ("mean", "none"), "online.baseline")
+    _choice(cfg.online.init, ("scratch", "offline"), "online.init")
+    for subset in cfg.subsets:
+        _choice(subset, SUBSETS, "subsets[...]")
+    for method in cfg.eval.methods:
+        _choice(method, METHODS, "eval.methods[...]")
+    for h in [cfg.memory.horizon, *cfg.eval.horizons]:
+        if h is not None and (not isinstance(h, int) or h < 1):
+            raise ValueError(f"a horizon must be a positive int or null (unlimited), got {h!r}")
+    if cfg.backbone.kind == "hf" and not cfg.backbone.model:
+        raise ValueError("backbone.kind=hf needs backbone.model=<hub id or local directory>")
+    for key in ("expert.p_random", "backbone.p_random_action", "backbone.p_hallucinate"):
+        value = OmegaConf.select(cfg, key)
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{key} must lie in [0, 1], got {value}")
+
+
+def make_logger(cfg: DictConfig, output_dir: Path) -> Any:
+    """torchrl's logger for ``logger.backend`` under ``<output_dir>/logs``; ``None`` when the backend is ""."""
+    if cfg.logger.backend == "":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    try:
+        return get_logger(
+            cfg.logger.backend,
+            logger_name=str(output_dir / "logs"),
+            experiment_name="memctrl",
+            wandb_kwargs={"project": cfg.logger.project, "save_dir": str(output_dir / "logs"), "offline": True},
+        )
+    except ImportError as err:
+        raise ImportError(
+            f"logger.backend={cfg.logger.backend!r} needs its package: pip install -e '.[{cfg.logger.backend}]' "
+            f'(or logger.backend=csv / logger.backend="")'
+        ) from err
+
+
+def log_metrics(logger: Any, metrics: dict[str, float], step: int) -> None:
+    if logger is not None:
+        for name, value in metrics.items():
+            logger.log_scalar(name, float(value), step=step)
+
+
+def make_expert(cfg: DictConfig, output_dir: Path) -> Any:
+    """The labelling expert of ``expert.kind``, with the configured failure rate."""
+    from collectors.expert import FallibleExpert
+    from memctrl.experts import make_expert as make_base_expert
+
+    return FallibleExpert(make_base_expert(cfg.expert, output_dir=output_dir), p_random=cfg.expert.p_random,
+                          seed=cfg.seed)  # fmt: skip

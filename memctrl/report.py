@@ -1,0 +1,70 @@
+"""``results.json``, ``results.md`` (laid out like the paper's Table 1) and the horizon-sweep table and plot."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+SHORT = {"base": "Base", "common_sense": "Common", "complex_instruction": "Complex", "spatial": "Spatial",
+         "long_horizon": "Long"}  # fmt: skip
+
+
+def results_table(methods: dict[str, dict], subsets: Sequence[str]) -> str:
+    """Markdown: success (%) per subset and on average (with its 95% CI), kept %, invalid actions/episode, W."""
+    header = ["Method", "Avg", *(SHORT.get(s, s) for s in subsets), "Avg 95% CI", "Kept %", "Invalid/ep", "W"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, m in methods.items():
+        lo, hi = m["success_ci95"]["avg"]
+        cells = [name, f"{100 * m['success']['avg']:.1f}", *(f"{100 * m['success'][s]:.0f}" for s in subsets),
+                 f"[{100 * lo:.1f}, {100 * hi:.1f}]", f"{100 * m['kept_fraction']:.1f}",
+                 f"{m['invalid_actions']:.2f}", f"{100 * m['weighted_score']:.1f}"]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def sweep_table(sweep: dict[str, dict[str, dict]]) -> str:
+    """Markdown: average success (%) of every method at every horizon."""
+    horizons = list(sweep)
+    methods = list(next(iter(sweep.values())))
+    lines = ["| Method | " + " | ".join(f"h={h}" for h in horizons) + " |", "|" + "---|" * (len(horizons) + 1)]
+    for method in methods:
+        cells = [f"{100 * sweep[h][method]['success']['avg']:.1f}" for h in horizons]
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_sweep(sweep: dict[str, dict[str, dict]], path: Path) -> Path:
+    """Success against horizon, one line per method, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    horizons = list(sweep)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for method in next(iter(sweep.values())):
+        ax.plot(horizons, [100 * sweep[h][method]["success"]["avg"] for h in horizons], marker="o", label=method)
+    ax.set_xlabel("context horizon h (entries)")
+    ax.set_ylabel("average success (%)")
+    ax.set_title("Success against horizon (BabyAI-EB eval)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_results(results: dict[str, Any], output_dir: Path, subsets: Sequence[str]) -> None:
+    """Write ``results.json`` and ``results.md`` (plus ``sweep.png`` when there is a sweep)."""
+    output_dir.mkdir(parents=True, exist_ok=True)
+    tmp = output_dir / "results.json.tmp"
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(output_dir / "results.json")  # atomic: a reader never sees half a file
+    text = ["# MemCtrl results", "", "Success (%) on the eval split, kept % of steps, invalid actions per episode,",
+            "and W = success · (1 − kept%/100) (%).", "", results_table(results["methods"], subsets)]  # fmt: skip
+    if "sweep" in results:
+        text += ["", "## Horizon sweep (average success, %)", "", sweep_table(results["sweep"])]
+        plot_sweep(results["sweep"], output_dir / "sweep.png")
+    (output_dir / "results.md").write_text("\n".join(text) + "\n")

@@ -1,0 +1,96 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from collectors.expert import ExpertBuffer, FallibleExpert, collect_expert_episodes, label_episode
+from tests.fakes import CountingEnv, EchoBackbone
+
+
+def _step(visible, action, valid):
+    return {"visible": set(visible), "action": action, "valid": valid}
+
+
+def test_paper_labels_positive_when_valid_or_episode_succeeded():
+    steps = [_step([], "turn left", True), _step([], "pick up the red ball", False)]
+    assert label_episode(steps, success=False)[0] == [1.0, 0.0]
+    assert label_episode(steps, success=True)[0] == [1.0, 1.0]
+
+
+def test_hindsight_labels_mark_observations_a_later_action_needed():
+    steps = [
+        _step(["red ball", "grey door"], "turn left", True),  # shows the ball, needed at t=2 when out of view
+        _step(["blue key"], "turn left", True),  # the key is never used
+        _step([], "navigate to the red ball", True),
+        _step(["red ball"], "pick up the red ball", True),  # in view when needed: no memory was needed
+    ]
+    assert label_episode(steps, success=True)[1] == [1.0, 0.0, 0.0, 0.0]
+
+
+def test_fallible_expert_replaces_actions_at_the_configured_rate():
+    class Always:
+        def reset(self, env): ...
+        def act(self, env): return "turn left"  # noqa: E704
+        def update(self, info): ...
+
+    expert = FallibleExpert(Always(), p_random=0.5, seed=0)
+    env = CountingEnv()
+    actions = [expert.act(env) for _ in range(4000)]
+    replaced = sum(a != "turn left" for a in actions) / len(actions)
+    assert abs(replaced - 0.5 * 3 / 4) < 0.03  # a random skill is "turn left" a quarter of the time
+    with pytest.raises(ValueError, match=r"p_random must lie in \[0, 1\]"):
+        FallibleExpert(Always(), p_random=1.5)
+
+
+def _collect(tmp_path, label_key="label_paper"):
+    class Oracle:
+        def reset(self, env): ...
+        def act(self, env):  # odd episodes end on an invalid action, so they fail
+            last = env.t == 2 + env.current_episode_index % 3
+            return "fly" if last and env.current_episode_index % 2 else "turn left"
+
+        def update(self, info): ...
+
+    env = CountingEnv()
+    data, rows, stats = collect_expert_episodes(env, Oracle(), EchoBackbone(), num_episodes=5, episodes="sequential")
+    buffer = ExpertBuffer(tmp_path / "expert", batch_size=400, label_key=label_key)
+    buffer.extend(data, rows)
+    return buffer, data, stats
+
+
+def test_collection_embeds_with_the_student_and_labels_every_step(tmp_path):
+    buffer, data, stats = _collect(tmp_path)
+    assert len(buffer) == 3 + 4 + 5 + 3 + 4
+    assert stats["success"] == pytest.approx(3 / 5)
+    assert data["embedding"].shape == (19, 8)
+    # Episodes 1 and 3 failed on an invalid last step: those steps are the paper rule's only negatives.
+    negatives = data["label_paper"].squeeze(-1) == 0
+    assert data["episode_id"][negatives].unique().tolist() == [1, 3]
+    rows = [json.loads(line) for line in (tmp_path / "expert" / "texts.jsonl").read_text().splitlines()]
+    assert len(rows) == 19 and rows[0]["action"] == "turn left"
+
+
+def test_buffer_balances_classes_and_survives_a_reload(tmp_path):
+    buffer, data, _ = _collect(tmp_path)
+    counts = buffer.balance()
+    assert counts == {"positives": 17.0, "negatives": 2.0}
+    draws = torch.cat([buffer.sample()["label"] for _ in range(10)])
+    assert abs(draws.mean().item() - 0.5) < 0.05
+    buffer.save()
+    loaded = ExpertBuffer.load(tmp_path / "expert", batch_size=400)
+    torch.testing.assert_close(loaded.storage[: len(loaded)]["embedding"], data["embedding"])
+    loaded.balance()
+    assert abs(torch.cat([loaded.sample()["label"] for _ in range(10)]).mean().item() - 0.5) < 0.05
+
+
+def test_single_class_buffer_says_what_to_change(tmp_path):
+    buffer, _, _ = _collect(tmp_path, label_key="label_hindsight")
+    with pytest.raises(ValueError, match="raise expert.p_random"):
+        buffer.balance()
+
+
+def test_loading_a_missing_buffer_names_the_stage(tmp_path):
+    with pytest.raises(FileNotFoundError, match="stage=expert"):
+        ExpertBuffer.load(tmp_path)

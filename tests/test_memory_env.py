@@ -1,0 +1,99 @@
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.envs.utils import check_env_specs
+
+from memctrl.envs.memory_env import MemoryControlEnv, paper_reward
+from memctrl.gates import make_gate
+from memctrl.heads import MemoryHead, make_memory_actor
+from tests.fakes import CountingEnv, EchoBackbone
+
+
+def _env(batch: int = 3, **kwargs) -> MemoryControlEnv:
+    return MemoryControlEnv([CountingEnv() for _ in range(batch)], EchoBackbone(), horizon=2, **kwargs)
+
+
+def test_passes_torchrl_check_env_specs():
+    check_env_specs(_env(ask_agent_keep=True))
+
+
+def test_paper_reward_is_success_plus_valid_with_weights():
+    assert paper_reward(1.0, 1.0) == 2.0
+    assert paper_reward(0.0, 1.0) == 1.0
+    assert paper_reward(1.0, 0.0, success_weight=2.0, valid_weight=0.5) == 2.0
+
+
+def test_memory_follows_the_gate_and_the_env_sees_the_context():
+    env = _env(batch=1)
+    td = env.reset()
+    for keep in (1.0, 0.0, 1.0):
+        td["action"] = torch.tensor([[keep]])
+        td = env.step(td)["next"]
+    bank = env.banks[0]
+    assert [entry.step for entry in bank] == [0, 2]  # steps 0 and 2 kept, step 1 discarded
+    assert env.envs[0].contexts == [[], [{"description": "start", "objects": [], "env_step": 0}],
+                                    [{"description": "start", "objects": [], "env_step": 0}]]  # fmt: skip
+
+
+def test_memory_rule_off_hands_the_env_no_context():
+    env = _env(batch=1, memory_rule=False)
+    td = env.reset()
+    td["action"] = torch.ones(1, 1)
+    env.step(td)
+    assert env.envs[0].contexts == [None]
+
+
+def test_invalid_plan_is_an_invalid_action_not_a_crash():
+    env = MemoryControlEnv([CountingEnv()], EchoBackbone(invalid=True), horizon=None)
+    td = env.reset()
+    td["action"] = torch.ones(1, 1)
+    out = env.step(td)["next"]
+    assert out["action_valid"].item() == 0.0 and out["reward"].item() == 0.0
+
+
+def test_partial_resets_restart_only_finished_sub_episodes():
+    env = _env(batch=2, episodes="sequential")
+    rollout = env.rollout(8, policy=make_gate("complete"), break_when_any_done=False)
+    done = rollout["next", "done"].squeeze(-1)
+    # sub-episode 0 plays episode 0 (3 steps) then 2 (5 steps); sub-episode 1 plays 1 (4 steps) then 3 (3 steps)
+    assert done[0].nonzero().squeeze(-1).tolist() == [2, 7]
+    assert done[1].nonzero().squeeze(-1).tolist() == [3, 6]
+    assert rollout["episode_index"][0, :, 0].tolist() == [0, 0, 0, 2, 2, 2, 2, 2]
+
+
+def test_one_batched_agent_call_per_step():
+    env = _env(batch=3)
+    env.reset()
+    calls = env.backbone.calls
+    env.rand_step(TensorDict(action=torch.ones(3, 1), batch_size=[3]))
+    assert env.backbone.calls == calls + 1
+
+
+def test_collector_yields_complete_episodes():
+    env = _env(batch=3)
+    collector = Collector(env, make_memory_actor(MemoryHead(8, hidden_dim=4)), frames_per_batch=40,
+                          trajs_per_batch=5, traj_format="cat", auto_register_policy_transforms=False)  # fmt: skip
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    done = batch["next", "done"].squeeze(-1)
+    traj = batch["collector", "traj_ids"]
+    assert int(done.sum()) == 5 and bool(done[-1])
+    for t in traj.unique():  # every trajectory ends exactly once, at its last step
+        steps = (traj == t).nonzero().squeeze(-1)
+        assert done[steps].tolist() == [False] * (len(steps) - 1) + [True]
+
+
+def test_gates_read_the_observation():
+    td = TensorDict(embedding=torch.zeros(4, 8), max_similarity=torch.tensor([[-1.0], [0.5], [0.95], [1.0]]),
+                    agent_keep=torch.tensor([[1.0], [0.0], [1.0], [0.0]]), batch_size=[4])  # fmt: skip
+    assert make_gate("none")(td.clone())["action"].sum() == 0
+    assert make_gate("complete")(td.clone())["action"].sum() == 4
+    assert make_gate("simple")(td.clone())["action"].squeeze(-1).tolist() == [1.0, 0.0, 1.0, 0.0]
+    novelty = make_gate("novelty", novelty_threshold=0.9)(td.clone())["action"].squeeze(-1)
+    assert novelty.tolist() == [1.0, 1.0, 0.0, 0.0]
+    big = TensorDict(embedding=torch.zeros(4000, 8), batch_size=[4000])
+    assert abs(make_gate("random", keep_rate=0.3)(big)["action"].mean().item() - 0.3) < 0.03
