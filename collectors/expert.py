@@ -99,20 +99,29 @@ class ExpertBuffer:
         capacity: the most samples held.
         batch_size: samples per ``sample()``.
         label_key: ``"label_paper"`` or ``"label_hindsight"``: the label that is balanced and exposed as ``label``.
+        seed: seeds the sampler (its own generator, so sampling is reproducible).
     """
 
     def __init__(
-        self, directory: str | Path, *, capacity: int = 200_000, batch_size: int = 256, label_key: str = "label_paper"
+        self,
+        directory: str | Path,
+        *,
+        capacity: int = 200_000,
+        batch_size: int = 256,
+        label_key: str = "label_paper",
+        seed: int = 0,
     ) -> None:
         self.directory = Path(directory)
         self.capacity = capacity
         self.batch_size = batch_size
         self.label_key = label_key
         self.storage = LazyMemmapStorage(capacity)
+        self.generator = torch.Generator().manual_seed(seed)  # the sampler's; checkpointed with the head
         self.buffer = TensorDictReplayBuffer(
             storage=self.storage,
             sampler=PrioritizedSampler(capacity, alpha=1.0, beta=1.0),
             batch_size=batch_size,
+            generator=self.generator,
         )
 
     def __len__(self) -> int:
@@ -228,7 +237,10 @@ def collect_expert_episodes(
                 }
             )
     n = len(rows)
-    column = lambda key, dtype=torch.float32: torch.tensor([[float(r[key])] for r in rows], dtype=dtype)  # noqa: E731
+
+    def column(key: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        return torch.tensor([[float(row[key])] for row in rows], dtype=dtype)  # (N, 1)
+
     data = TensorDict(
         embedding=torch.stack(embeddings) if embeddings else torch.zeros(0, backbone.embedding_dim),
         label_paper=column("label_paper"),

@@ -5,6 +5,7 @@
 seed: 0
 output_dir: outputs/default           # everything the run writes goes here
 stage: all                            # all | expert | offline | online | eval
+restart_stage: null                   # null | expert | offline | online | eval: discard that stage's files, redo it
 progress: true                        # tqdm bars on long stages
 subsets: [base, common_sense, complex_instruction, spatial, long_horizon]
 
@@ -45,7 +46,7 @@ reward:
 
 expert:
   kind: oracle                        # oracle | openai | hf
-  p_random: 0.25                      # chance per expert step of a random skill (expert failures)
+  p_random: 0.5                       # chance per expert step of a random skill (expert failures)
   episodes_per_subset: 120            # train-split episodes rolled out per subset
   labels: paper                       # paper | hindsight: the rule head_offline is trained on
   # openai / hf only
@@ -81,9 +82,20 @@ eval:
   novelty_threshold: 0.9              # cosine similarity below which an observation counts as new
   horizons: []                        # extra horizons for the sweep (null = unlimited); [] = no sweep
 
+checkpoint:
+  expert_chunk: 20                    # episodes per atomically written expert chunk
+  offline_every: 250                  # BCE steps between checkpoints
+  online_every: 5                     # REINFORCE iterations between checkpoints
+
 logger:
   backend: csv                        # csv | tensorboard | wandb | "" (off)
   project: memctrl
+
+viz:                                  # python -m memctrl.visualize
+  gate: head_rl                       # filmstrip gate (any eval method) | "" (no filmstrip)
+  subset: long_horizon                # eval subset of the filmstrip episode
+  episode: 0                          # eval-split episode index
+  max_frames: 30                      # frames drawn; longer episodes are cut
 
 hydra:
   run:

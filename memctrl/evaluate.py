@@ -35,10 +35,11 @@ def evaluate_gate(
     """Play the first ``num_episodes`` eval episodes of every subset with ``gate`` deciding b (deterministic).
 
     The horizon is ``cfg.memory.horizon``. Each episode index is counted once; sub-episodes that wrap past the
-    last index are dropped.
+    last index are dropped. The backbone is reseeded per subset, so every gate meets the same random numbers.
     """
     records: list[EpisodeRecord] = []
-    for subset in subsets:
+    for i, subset in enumerate(subsets):
+        backbone.reseed(cfg.seed + i)  # every gate meets the same agent randomness on a subset
         env = MemoryControlEnv.from_config(
             cfg,
             backbone=backbone,

@@ -20,6 +20,10 @@ METHODS = (
 )  # fmt: skip
 
 
+# Evaluated heads and their directories under <output_dir>/heads.
+HEADS = {"head_offline": "offline", "head_rl": "rl", "head_hindsight": "offline_hindsight"}
+
+
 def _choice(value: Any, valid: tuple, name: str) -> None:
     if value not in valid:
         raise ValueError(f"{name}={value!r} is not valid; choose one of {list(valid)}")
@@ -37,6 +41,7 @@ def validate_config(cfg: DictConfig) -> None:
     _choice(cfg.logger.backend, LOGGER_BACKENDS, "logger.backend")
     _choice(cfg.online.baseline, ("mean", "none"), "online.baseline")
     _choice(cfg.online.init, ("scratch", "offline"), "online.init")
+    _choice(cfg.restart_stage, (None, "expert", "offline", "online", "eval"), "restart_stage")
     for subset in cfg.subsets:
         _choice(subset, SUBSETS, "subsets[...]")
     for method in cfg.eval.methods:
@@ -78,10 +83,10 @@ def log_metrics(logger: Any, metrics: dict[str, float], step: int) -> None:
             logger.log_scalar(name, float(value), step=step)
 
 
-def make_expert(cfg: DictConfig, output_dir: Path) -> Any:
-    """The labelling expert of ``expert.kind``, with the configured failure rate."""
+def make_expert(cfg: DictConfig, output_dir: Path, *, seed: int) -> Any:
+    """The labelling expert of ``expert.kind``, with the configured failure rate seeded by ``seed``."""
     from collectors.expert import FallibleExpert
     from memctrl.experts import make_expert as make_base_expert
 
     return FallibleExpert(make_base_expert(cfg.expert, output_dir=output_dir), p_random=cfg.expert.p_random,
-                          seed=cfg.seed)  # fmt: skip
+                          seed=seed)  # fmt: skip

@@ -25,6 +25,7 @@ Run:
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -32,36 +33,59 @@ from typing import Any
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.collectors import Collector
+from tensordict import TensorDict
 from tqdm import tqdm
 
 from collectors.expert import ExpertBuffer, collect_expert_episodes
+from collectors.online import make_online_collector
 from losses import MemoryBCELoss, MemoryReinforceLoss
 from memctrl.backbones import make_backbone
+from memctrl.checkpoint import RunState, atomic_write_text, load_checkpoint, save_checkpoint
 from memctrl.envs.factory import make_embodied_env
 from memctrl.envs.memory_env import MemoryControlEnv
 from memctrl.evaluate import evaluate_gate
-from memctrl.factories import log_metrics, make_expert, make_logger, validate_config
+from memctrl.factories import HEADS, log_metrics, make_expert, make_logger, validate_config
 from memctrl.gates import make_gate
 from memctrl.heads import MemoryHead, make_memory_actor
 from memctrl.metrics import summarize
 from memctrl.report import write_results
 
-HEADS = {"head_offline": "offline", "head_rl": "rl", "head_hindsight": "offline_hindsight"}
+STAGE_ORDER = ("expert", "offline", "online", "eval")
+# What restart_stage=<stage> discards, relative to the output directory.
+STAGE_FILES = {
+    "expert": ["expert"],
+    "offline": ["checkpoints/offline_paper.pt", "checkpoints/offline_hindsight.pt", "heads/offline",
+                "heads/offline_hindsight"],
+    "online": ["checkpoints/online.pt", "heads/rl"],
+    "eval": ["eval", "results.json", "results.md", "sweep.png"],
+}  # fmt: skip
 
 
 def train(cfg: DictConfig) -> dict[str, Any]:
-    """Run the stages named by ``cfg.stage`` and return the results (empty unless ``eval`` ran)."""
+    """Run the stages named by ``cfg.stage``, resuming whatever ``cfg.output_dir`` already holds.
+
+    A finished stage is not redone; an unfinished one continues from its last checkpoint. Returns the results
+    (empty unless ``eval`` ran).
+    """
     validate_config(cfg)
     output_dir = Path(cfg.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
-    (output_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    state = RunState(output_dir)
+    if cfg.restart_stage:
+        for relative in STAGE_FILES[cfg.restart_stage]:
+            target = output_dir / relative
+            shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+        state.forget(cfg.restart_stage)
     torch.manual_seed(cfg.seed)
     backbone = make_backbone(cfg.backbone)
     logger = make_logger(cfg, output_dir)
-    stages = ("expert", "offline", "online", "eval") if cfg.stage == "all" else (cfg.stage,)
+    stages = STAGE_ORDER if cfg.stage == "all" else (cfg.stage,)
     results: dict[str, Any] = {}
     for stage in stages:
+        if state.is_done(stage) and stage != "eval":
+            continue
+        state.start(stage)
         start = time.perf_counter()
         if stage == "expert":
             run_expert(cfg, backbone, output_dir, logger)
@@ -71,28 +95,48 @@ def train(cfg: DictConfig) -> dict[str, Any]:
             run_online(cfg, backbone, output_dir, logger)
         else:
             results = evaluate_methods(cfg, backbone=backbone, logger=logger)
+        state.mark_done(stage)
         log_metrics(logger, {f"time/{stage}_s": time.perf_counter() - start}, 0)
     return results
 
 
 def run_expert(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) -> ExpertBuffer:
-    """Roll out the expert on every subset's train split into ``<output_dir>/expert``."""
+    """Roll out the expert on every subset's train split into ``<output_dir>/expert``.
+
+    Episodes are collected in chunks of ``checkpoint.expert_chunk``, each written atomically and seeded by its
+    position, so a killed run resumes at the first missing chunk and every episode lands exactly once.
+    """
     directory = output_dir / "expert"
-    buffer = ExpertBuffer(directory, label_key=f"label_{cfg.expert.labels}")
-    (directory / "texts.jsonl").unlink(missing_ok=True)
-    expert = make_expert(cfg, output_dir)
-    stats = {}
-    n = cfg.expert.episodes_per_subset
+    n, size = cfg.expert.episodes_per_subset, cfg.checkpoint.expert_chunk
+    chunks = []
     for i, subset in enumerate(tqdm(cfg.subsets, desc="expert", disable=not cfg.progress)):
         env = make_embodied_env(cfg.env, eval_set=subset, split="train")
-        data, rows, stats[subset] = collect_expert_episodes(
-            env, expert, backbone, num_episodes=n, seed=cfg.seed + i, episode_offset=i * n, subset_id=i
-        )
-        buffer.extend(data, rows)
+        for c, first in enumerate(range(0, n, size)):
+            path = directory / "chunks" / f"{i:02d}_{c:04d}.pt"
+            chunks.append(path)
+            if path.is_file():
+                continue
+            seed = cfg.seed * 1_000_003 + i * 10_007 + c
+            data, rows, stats = collect_expert_episodes(
+                env, make_expert(cfg, output_dir, seed=seed), backbone, num_episodes=min(size, n - first),
+                seed=seed, episode_offset=i * n + first, subset_id=i,
+            )  # fmt: skip
+            save_checkpoint(path, {"data": data.to_dict(), "rows": rows, "stats": stats, "subset": subset})
+    buffer = ExpertBuffer(directory, label_key=f"label_{cfg.expert.labels}", seed=cfg.seed)
+    (directory / "texts.jsonl").unlink(missing_ok=True)
+    per_subset: dict[str, list[dict]] = {}
+    for path in chunks:
+        chunk = load_checkpoint(path, "expert")
+        data = TensorDict(chunk["data"], batch_size=[len(chunk["rows"])])
+        buffer.extend(data, chunk["rows"])
+        per_subset.setdefault(chunk["subset"], []).append(chunk["stats"])
     buffer.save()
+    stats = {s: {"episodes": sum(c["episodes"] for c in cs),
+                 "success": sum(c["success"] * c["episodes"] for c in cs) / sum(c["episodes"] for c in cs)}
+             for s, cs in per_subset.items()}  # fmt: skip
     labels = {rule: float(buffer.storage[: len(buffer)][f"label_{rule}"].mean()) for rule in ("paper", "hindsight")}
     summary = {"subsets": stats, "samples": len(buffer), "positive_fraction": labels}
-    (directory / "stats.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(directory / "stats.json", json.dumps(summary, indent=2))
     log_metrics(logger, {"rollout/expert_success": sum(s["success"] for s in stats.values()) / len(stats),
                          "rollout/expert_samples": len(buffer)}, 0)  # fmt: skip
     return buffer
@@ -106,19 +150,25 @@ def run_offline(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) -
     heads = {}
     for rule in rules:
         name = "offline" if rule == cfg.expert.labels else f"offline_{rule}"
-        buffer = ExpertBuffer.load(output_dir / "expert", batch_size=cfg.offline.batch_size, label_key=f"label_{rule}")
+        buffer = ExpertBuffer.load(output_dir / "expert", batch_size=cfg.offline.batch_size,
+                                   label_key=f"label_{rule}", seed=cfg.seed)  # fmt: skip
         buffer.balance()
         head = MemoryHead(backbone.embedding_dim, hidden_dim=cfg.offline.hidden_dim)
         loss_module = MemoryBCELoss(make_memory_actor(head))
         optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.offline.lr)
-        for step in tqdm(range(cfg.offline.steps), desc=f"offline/{rule}", disable=not cfg.progress):
+        checkpoint = output_dir / "checkpoints" / f"offline_{rule}.pt"
+        first = _resume(checkpoint, "offline", head, optimizer, buffer.generator)
+        for step in tqdm(range(first, cfg.offline.steps), desc=f"offline/{rule}", disable=not cfg.progress):
             out = loss_module(buffer.sample())
+            _check_finite(out["loss_bce"], f"offline/{rule}", step, checkpoint)
             optimizer.zero_grad()
             out["loss_bce"].backward()
             optimizer.step()
             if step % 50 == 0 or step == cfg.offline.steps - 1:
                 log_metrics(logger, {f"train/{name}_loss": out["loss_bce"].item(),
                                      f"train/{name}_accuracy": out["accuracy"].item()}, step)  # fmt: skip
+            if (step + 1) % cfg.checkpoint.offline_every == 0:
+                _save(checkpoint, head, optimizer, step + 1, buffer.generator)
         head.save_pretrained(output_dir / "heads" / name)
         heads[name] = head
     return heads
@@ -132,7 +182,6 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
     else:
         head = MemoryHead(backbone.embedding_dim, hidden_dim=cfg.offline.hidden_dim)
     actor = make_memory_actor(head)
-    env = MemoryControlEnv.from_config(cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train")
     loss_module = MemoryReinforceLoss(
         actor,
         gamma=cfg.online.gamma,
@@ -141,19 +190,20 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
         entropy_coeff=cfg.online.entropy_coeff,
     )
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.online.lr)
-    collector = Collector(
-        env,
-        actor,
-        frames_per_batch=cfg.online.episodes_per_batch * 30,
-        trajs_per_batch=cfg.online.episodes_per_batch,
-        traj_format="cat",
-        auto_register_policy_transforms=False,
-    )
+    checkpoint = output_dir / "checkpoints" / "online.pt"
+    first = _resume(checkpoint, "online", head, optimizer)
+    # A resumed run draws fresh episodes: the env's episode order is seeded by the iteration it starts at.
+    env = MemoryControlEnv.from_config(cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train",
+                                       seed=cfg.seed + first)  # fmt: skip
+    collector = make_online_collector(env, actor, episodes_per_batch=cfg.online.episodes_per_batch)
     try:
-        bar = tqdm(total=cfg.online.iterations, desc="online", disable=not cfg.progress)
-        for iteration, batch in enumerate(collector):
+        bar = tqdm(initial=first, total=cfg.online.iterations, desc="online", disable=not cfg.progress)
+        for iteration, batch in enumerate(collector, start=first):
+            if iteration >= cfg.online.iterations:
+                break
             out = loss_module(batch)
             loss = out["loss_actor"] + out["loss_entropy"]
+            _check_finite(loss, "online", iteration, checkpoint)
             optimizer.zero_grad()
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.online.grad_clip)
@@ -173,13 +223,42 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
                 iteration,
             )
             bar.update(1)
-            if iteration + 1 >= cfg.online.iterations:
-                break
+            if (iteration + 1) % cfg.checkpoint.online_every == 0:
+                _save(checkpoint, head, optimizer, iteration + 1)
         bar.close()
     finally:
         collector.shutdown()
     head.save_pretrained(output_dir / "heads" / "rl")
     return head
+
+
+def _save(path: Path, head: MemoryHead, optimizer: torch.optim.Optimizer, step: int,
+          generator: torch.Generator | None = None) -> None:  # fmt: skip
+    state = {"head": head.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+             "torch_rng": torch.get_rng_state()}  # fmt: skip
+    if generator is not None:
+        state["sampler_rng"] = generator.get_state()
+    save_checkpoint(path, state)
+
+
+def _resume(path: Path, stage: str, head: MemoryHead, optimizer: torch.optim.Optimizer,
+            generator: torch.Generator | None = None) -> int:  # fmt: skip
+    """Restore a stage's checkpoint if there is one; returns the step to continue from."""
+    if not path.is_file():
+        return 0
+    state = load_checkpoint(path, stage)
+    head.load_state_dict(state["head"])
+    optimizer.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["torch_rng"])
+    if generator is not None:
+        generator.set_state(state["sampler_rng"])
+    return int(state["step"])
+
+
+def _check_finite(loss: torch.Tensor, stage: str, step: int, checkpoint: Path) -> None:
+    if not torch.isfinite(loss):
+        kept = f"the last good checkpoint is {checkpoint}" if checkpoint.is_file() else "no checkpoint was written yet"
+        raise FloatingPointError(f"non-finite loss ({loss.item()}) in stage {stage} at step {step}; {kept}")
 
 
 def evaluate_methods(cfg: DictConfig, *, backbone: Any = None, logger: Any = None) -> dict[str, Any]:
@@ -205,28 +284,34 @@ def evaluate_methods(cfg: DictConfig, *, backbone: Any = None, logger: Any = Non
 
 
 def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Path) -> dict[str, dict]:
+    """Every method at ``cfg.memory.horizon``; each method's summary is saved as it finishes (resumable)."""
+    tag = "unlimited" if cfg.memory.horizon is None else f"h{cfg.memory.horizon}"
     out: dict[str, dict] = {}
-    heads = {}
-    for method in methods:  # heads first: the random controls need their keep rates
-        if method.startswith("head_"):
-            heads[method] = MemoryHead.from_pretrained(output_dir / "heads" / HEADS[method])
-            heads[method].check_backbone(backbone.embedding_dim)
-    for method in sorted(methods, key=lambda m: m.startswith("random_")):
-        if method.startswith("head_"):
-            gate = make_gate("head", head=heads[method])
-        elif method.startswith("random_"):
-            source = "head_" + method.removeprefix("random_")
-            if source not in out:
-                raise ValueError(f"eval.methods has {method!r} but not {source!r}, whose keep rate it copies")
-            gate = make_gate("random", keep_rate=out[source]["kept_fraction"], seed=cfg.seed)
-        else:
-            gate = make_gate(method, novelty_threshold=cfg.eval.novelty_threshold)
+    for method in sorted(methods, key=lambda m: m.startswith("random_")):  # random_* copies a head's keep rate
+        path = output_dir / "eval" / tag / f"{method}.json"
+        if path.is_file():
+            out[method] = json.loads(path.read_text())
+            continue
         records = evaluate_gate(
-            cfg, gate, backbone, subsets=cfg.subsets, num_episodes=cfg.eval.episodes,
-            ask_agent_keep=method == "simple", desc=method,
+            cfg, _gate(cfg, method, out, backbone, output_dir), backbone, subsets=cfg.subsets,
+            num_episodes=cfg.eval.episodes, ask_agent_keep=method == "simple", desc=method,
         )  # fmt: skip
         out[method] = summarize(records, cfg.subsets)
+        atomic_write_text(path, json.dumps(out[method]))
     return {m: out[m] for m in methods}
+
+
+def _gate(cfg: DictConfig, method: str, done: dict[str, dict], backbone: Any, output_dir: Path) -> Any:
+    if method.startswith("head_"):
+        head = MemoryHead.from_pretrained(output_dir / "heads" / HEADS[method])
+        head.check_backbone(backbone.embedding_dim)
+        return make_gate("head", head=head)
+    if method.startswith("random_"):
+        source = "head_" + method.removeprefix("random_")
+        if source not in done:
+            raise ValueError(f"eval.methods has {method!r} but not {source!r}, whose keep rate it copies")
+        return make_gate("random", keep_rate=done[source]["kept_fraction"], seed=cfg.seed)
+    return make_gate(method, novelty_threshold=cfg.eval.novelty_threshold)
 
 
 @hydra.main(config_path="../configs", config_name="default", version_base="1.3")

@@ -63,3 +63,6 @@ class EchoBackbone:
 
     def should_keep(self, observation, instruction, context):
         return len(context) == 0
+
+    def reseed(self, seed):
+        pass

@@ -2,9 +2,9 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
+from collectors.online import make_online_collector
 from memctrl.envs.memory_env import MemoryControlEnv, paper_reward
 from memctrl.gates import make_gate
 from memctrl.heads import MemoryHead, make_memory_actor
@@ -73,8 +73,7 @@ def test_one_batched_agent_call_per_step():
 
 def test_collector_yields_complete_episodes():
     env = _env(batch=3)
-    collector = Collector(env, make_memory_actor(MemoryHead(8, hidden_dim=4)), frames_per_batch=40,
-                          trajs_per_batch=5, traj_format="cat", auto_register_policy_transforms=False)  # fmt: skip
+    collector = make_online_collector(env, make_memory_actor(MemoryHead(8, hidden_dim=4)), episodes_per_batch=5)
     try:
         batch = next(iter(collector))
     finally:

@@ -58,3 +58,7 @@ class Backbone(Protocol):
     ) -> bool:
         """The μ_Simple baseline: the agent itself says whether to keep the current observation."""
         ...
+
+    def reseed(self, seed: int) -> None:
+        """Restart the agent's sampling randomness (each gate is evaluated under the same random numbers)."""
+        ...

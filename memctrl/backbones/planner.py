@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -72,3 +73,6 @@ class PlannerBackbone:
 
     def should_keep(self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]) -> bool:
         return self.planner.should_keep(observation, instruction, list(context))
+
+    def reseed(self, seed: int) -> None:
+        self.planner = ContextPlanner(replace(self.planner.config, seed=seed))

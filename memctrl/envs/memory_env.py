@@ -134,12 +134,13 @@ class MemoryControlEnv(EnvBase):
         episodes: Literal["sequential", "random"] | None = None,
         ask_agent_keep: bool = False,
         num_envs: int | None = None,
+        seed: int | None = None,
         make_env: Callable[..., Any] | None = None,
     ) -> MemoryControlEnv:
         """Build from a composed config (``cfg.env``, ``cfg.backbone``, ``cfg.memory``, ``cfg.reward``).
 
         Keyword arguments override the config: the subset (a list spreads the sub-episodes over several
-        subsets, round-robin), the split, the episode order and the batch size.
+        subsets, round-robin), the split, the episode order, the batch size and the episode-order seed.
         """
         from memctrl.backbones import make_backbone
         from memctrl.envs.factory import make_embodied_env
@@ -158,7 +159,7 @@ class MemoryControlEnv(EnvBase):
             ask_agent_keep=ask_agent_keep,
             success_weight=cfg.reward.success_weight,
             valid_weight=cfg.reward.valid_weight,
-            seed=cfg.seed,
+            seed=cfg.seed if seed is None else seed,
         )
 
     # -- torchrl hooks ---------------------------------------------------------------------------------------

@@ -1,0 +1,95 @@
+"""Crash-safe run state: atomic writes, per-stage checkpoints, and which stages are done.
+
+Every file is written atomically (a temp file in the same directory, fsync, rename), so a run killed at any
+instant leaves either the old or the new version, never half a file. Checkpoints are plain dicts of tensors and
+numbers loaded with ``torch.load(..., weights_only=True)``: no pickle of arbitrary objects is ever read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+STATE_FILE = "state.json"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be read: names the file and how to start its stage afresh."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    """Write ``state`` (tensors, numbers, strings, nested dicts/lists of them) atomically."""
+    import io
+
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_checkpoint(path: Path, stage: str) -> dict[str, Any]:
+    """Read a checkpoint written by ``save_checkpoint``; a corrupt or truncated one raises ``CheckpointError``."""
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as err:  # torch raises several types for truncated or garbled zip archives
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or truncated ({type(err).__name__}: {err}). Nothing was changed. "
+            f"To start the {stage!r} stage afresh, rerun with restart_stage={stage} "
+            f"(it discards only that stage's checkpoint and outputs)"
+        ) from err
+
+
+class RunState:
+    """Which stages of a run are finished, in ``<output_dir>/state.json``."""
+
+    def __init__(self, output_dir: Path) -> None:
+        self.path = output_dir / STATE_FILE
+        self.done: list[str] = []
+        if self.path.is_file():
+            try:
+                self.done = json.loads(self.path.read_text())["done"]
+            except (json.JSONDecodeError, KeyError) as err:
+                raise CheckpointError(
+                    f"{self.path} is corrupt ({err}); delete it to redo every stage (finished stages' files stay)"
+                ) from err
+
+    def is_done(self, stage: str) -> bool:
+        return stage in self.done
+
+    def start(self, stage: str) -> None:
+        self._write(running=stage)
+
+    def mark_done(self, stage: str) -> None:
+        if stage not in self.done:
+            self.done.append(stage)
+        self._write(running=None)
+
+    def forget(self, stage: str) -> None:
+        if stage in self.done:
+            self.done.remove(stage)
+        self._write(running=None)
+
+    def _write(self, running: str | None) -> None:
+        atomic_write_text(self.path, json.dumps({"done": self.done, "running": running}))

@@ -1,0 +1,120 @@
+"""The toy recipe end to end: through ``train(cfg)``, as a subprocess, resumed, restarted and corrupted."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from memctrl.checkpoint import CheckpointError
+from memctrl.heads import MemoryHead
+from memctrl.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+METHODS = {"none", "complete", "simple", "head_offline", "head_rl", "random_offline", "random_rl", "novelty",
+           "head_hindsight", "random_hindsight"}  # fmt: skip
+
+
+def toy(tmp_path: Path, *overrides: str):
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return compose(config_name="toy", overrides=[f"output_dir={tmp_path}", *overrides])
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("toy")
+    return out, train(toy(out))
+
+
+def test_toy_run_writes_every_method_in_the_results_schema(toy_run):
+    out, results = toy_run
+    on_disk = json.loads((out / "results.json").read_text())
+    assert set(on_disk["methods"]) == METHODS == set(results["methods"])
+    for m in on_disk["methods"].values():
+        assert set(m["success"]) == {"base", "common_sense", "complex_instruction", "spatial", "long_horizon", "avg"}
+        assert all(0.0 <= v <= 1.0 for v in m["success"].values())
+        assert all(lo <= hi for lo, hi in m["success_ci95"].values())
+        assert m["episodes"] == 5 * 4
+    assert on_disk["methods"]["none"]["kept_fraction"] == 0.0
+    assert on_disk["methods"]["complete"]["kept_fraction"] == 1.0
+    assert on_disk["config"]["output_dir"] == str(out)
+    assert "| head_rl |" in (out / "results.md").read_text()
+
+
+def test_toy_run_leaves_heads_buffer_logs_and_state(toy_run):
+    out, _ = toy_run
+    for name in ("offline", "offline_hindsight", "rl"):
+        MemoryHead.from_pretrained(out / "heads" / name)
+    assert (out / "expert" / "buffer" / "storage_metadata.json").is_file()
+    assert json.loads((out / "state.json").read_text())["done"] == ["expert", "offline", "online", "eval"]
+    scalars = out / "logs" / "memctrl" / "scalars"
+    assert (scalars / "train" / "offline_loss.csv").is_file() or any(scalars.rglob("*offline_loss*"))
+
+
+def test_rerun_on_a_finished_dir_redoes_nothing_but_eval(toy_run):
+    out, _ = toy_run
+    head = out / "heads" / "rl" / "model.safetensors"
+    before = head.stat().st_mtime_ns
+    again = train(toy(out))
+    assert head.stat().st_mtime_ns == before
+    assert again["methods"] == json.loads((out / "results.json").read_text())["methods"]
+
+
+def test_same_seed_same_results(toy_run, tmp_path):
+    out, results = toy_run
+    assert train(toy(tmp_path))["methods"] == results["methods"]
+
+
+def test_corrupt_checkpoint_names_the_file_and_touches_nothing(tmp_path):
+    train(toy(tmp_path, "stage=expert"))
+    train(toy(tmp_path, "stage=offline", "checkpoint.offline_every=10"))
+    ckpt = tmp_path / "checkpoints" / "offline_paper.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[: len(ckpt.read_bytes()) // 2])  # truncate
+    (tmp_path / "state.json").write_text(json.dumps({"done": ["expert"], "running": None}))
+    listing = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    with pytest.raises(CheckpointError, match=r"offline_paper\.pt is corrupt or truncated.*restart_stage=offline"):
+        train(toy(tmp_path, "stage=offline"))
+    after = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    assert {p: t for p, t in after.items() if p.name != "config.yaml"} == {
+        p: t for p, t in listing.items() if p.name != "config.yaml"
+    }
+    train(toy(tmp_path, "stage=offline", "restart_stage=offline"))  # the offered way out works
+    MemoryHead.from_pretrained(tmp_path / "heads" / "offline")
+
+
+def test_non_finite_loss_stops_with_the_step_and_keeps_the_checkpoint(tmp_path, monkeypatch):
+    train(toy(tmp_path, "stage=expert"))
+    import losses.bce
+
+    real = losses.bce.binary_cross_entropy_with_logits
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        calls["n"] += 1
+        out = real(*args, **kwargs)
+        return out * float("nan") if calls["n"] > 12 else out
+
+    monkeypatch.setattr(losses.bce, "binary_cross_entropy_with_logits", poisoned)
+    with pytest.raises(FloatingPointError, match=r"stage offline/paper at step 12; the last good checkpoint is"):
+        train(toy(tmp_path, "stage=offline", "checkpoint.offline_every=5"))
+    state = torch.load(tmp_path / "checkpoints" / "offline_paper.pt", weights_only=True)
+    assert state["step"] == 10 and all(torch.isfinite(v).all() for v in state["head"].values())
+
+
+def test_python_m_memctrl_train_runs_as_a_subprocess(tmp_path):
+    cmd = [sys.executable, "-m", "memctrl.train", "--config-name", "toy", f"output_dir={tmp_path}",
+           "eval.methods=[none,complete,head_offline]", "offline.compare_labels=false", "logger.backend="]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert set(json.loads((tmp_path / "results.json").read_text())["methods"]) == {"none", "complete", "head_offline"}
+
+
+def test_bad_config_fails_at_start_up_before_writing_anything(tmp_path):
+    with pytest.raises(ValueError, match="backbone.kind='llama' is not valid"):
+        train(toy(tmp_path / "run", "backbone.kind=llama"))
+    assert not (tmp_path / "run").exists()
