@@ -1,0 +1,52 @@
+# @package _global_
+# MemCtrl on EB-ALFRED with Qwen2.5-VL-7B-Instruct as the frozen agent and GPT-4o as the expert (the paper's run).
+# python -m memctrl.train +recipes=eb_alfred_qwen2_5_vl_7b
+# Needs EmbodiedBench + ai2thor 2.1.0 installed into this env and an X server on :1 (memctrl/envs/embodiedbench.py).
+#
+# Compute (estimates, not measured here):
+# - agent: 8.3 B params in bf16 = 16.6 GB of weights; a prompt is about 5-8 k text tokens (EB's prompt with the
+#   171-298 ALFRED actions) + 256 image tokens (head_rgb resized to 448 px); KV cache about 57 kB/token,
+#   under 1 GB. Peak about 20 GB: one 24 GB GPU (the paper used an A5000) or anything larger.
+# - time: one agent call per env step (up to 30 steps + 10 invalid plans per episode), about 5-15 s per call with
+#   HF generate on an A100/H100 -> 3-8 min per episode; 50 episodes x 5 subsets = 12-35 GPU-hours per evaluation
+#   of one gate. The simulator adds about 0.3-1 s per step on the CPU.
+# - simulator: AI2-THOR 2.1.0 (Unity) on X display :1, about 2 GB RAM and 1-2 CPU cores per env.
+# - expert: GPT-4o at about 7-9 k input tokens (image 255 tokens) and 300-600 output tokens per call, about
+#   US$0.025 per call at 2025 prices; EmbodiedBench-style open-loop plans need about 3-8 calls per episode, so
+#   collecting 50 episodes x 5 subsets takes about 750-2000 calls.
+# - online RL (default.yaml: 40 iterations x 32 episodes = 1280 episodes at 3-8 min each) is about 65-170
+#   GPU-hours per head: lower online.iterations / online.episodes_per_batch to fit a budget.
+defaults:
+  - qwen2_5_vl_7b                   # the backbone: block (configs/recipes/qwen2_5_vl_7b.yaml)
+  - _self_
+
+output_dir: outputs/eb_alfred_qwen2_5_vl_7b
+
+env:
+  kind: eb_alfred
+  eval_set: base                      # default subset; `subsets` (default.yaml) lists the paper's five
+  split: train                        # EmbodiedBench has no training split: train and eval play the same episodes
+  resolution: 500                     # px, head_rgb side (EmbodiedBench's v0 default)
+  render: true                        # (BabyAI-EB only) EmbodiedBench always renders
+  memory_rule: false                  # EmbodiedBench has no memory rule
+  num_envs: 1                         # simulators per process: one AI2-THOR instance (EmbodiedBench runs one)
+
+# A local expert instead of GPT-4o: expert.kind=hf with an expert.backbone block shaped like a backbone recipe
+# (e.g. model: Qwen/Qwen2.5-VL-72B-Instruct, about 145 GB in bf16), see memctrl/experts/hf.py.
+expert:
+  kind: openai
+  base_url: https://api.openai.com/v1
+  model: gpt-4o-2024-08-06            # GPT-4o, pinned: 56.3% EB-ALFRED success in EmbodiedBench
+  api_key_env: OPENAI_API_KEY         # name of the environment variable holding the key (never the key)
+  max_requests: 3000                  # HTTP requests per run, retries included (~US$75 at most)
+  timeout_s: 120                      # s per request
+  max_retries: 5                      # retries after 429 / 5xx / timeout
+  retry_base_delay_s: 2.0             # s, doubles per retry
+  cache_dir: null                     # null = <output_dir>/expert/cache; reruns of cached calls cost nothing
+  episodes_per_subset: 50             # every episode of an EmbodiedBench subset
+  p_random: 0.0                       # no injected random skills: GPT-4o fails on its own (and its history
+                                      # would not show a replaced action)
+
+eval:
+  episodes: 50                        # an EmbodiedBench subset
+  num_envs: 1                         # one simulator
