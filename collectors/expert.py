@@ -6,8 +6,10 @@ labelled. Two label rules are stored side by side:
 
 - ``label_paper`` (default): positive if the expert's action was valid (``last_action_success``) or its episode
   succeeded, else negative;
-- ``label_hindsight`` (ours): positive if the observation showed an object that a later valid action of the
-  episode targeted while that object was out of view, i.e. remembering this observation was needed.
+- ``label_hindsight`` (ours): positive if the episode needed this entry of memory later: the observation was
+  the first sighting of an object the instruction names or a later valid action targets (a condition to
+  settle, a reference object, a key, a put-next destination), or its action made task progress (an agent that
+  forgets a finished subgoal does it again).
 
 An expert that never fails gives almost no negatives under the paper's rule (GPT-4o succeeds ~57% of the time),
 so ``FallibleExpert`` replaces the expert's action by a uniformly random skill with probability ``p_random``.
@@ -28,7 +30,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyMemmapStorage, PrioritizedSampler, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 from tqdm import tqdm
 
 LABEL_RULES = ("paper", "hindsight")
@@ -73,20 +75,24 @@ def action_target(action: str) -> str | None:
     return match.group(1) if match else None
 
 
-def label_episode(steps: list[dict[str, Any]], success: bool) -> tuple[list[float], list[float]]:
-    """Both label rules for one episode's steps (``visible``: names in view, ``action``, ``valid``)."""
+def label_episode(
+    steps: list[dict[str, Any]], success: bool, instruction: str = ""
+) -> tuple[list[float], list[float]]:
+    """Both label rules for one episode's steps (``visible``: names in view, ``action``, ``valid``,
+    ``progress``: whether the action raised ``task_progress``)."""
     paper = [float(step["valid"] or success) for step in steps]
-    hindsight = []
+    hindsight, seen = [], set()
     for t, step in enumerate(steps):
-        needed = any(
-            later["valid"]
-            and (target := action_target(later["action"])) is not None
-            and target in step["visible"]
-            and target not in later["visible"]
-            for later in steps[t + 1 :]
-        )
-        hindsight.append(float(needed))
+        later = {action_target(s["action"]) for s in steps[t + 1 :] if s["valid"]} - {None}
+        relevant = {name for name in step["visible"] if name in later or _names(instruction, name)}
+        novel = relevant - seen
+        seen |= step["visible"]
+        hindsight.append(float(bool(novel) or step["progress"]))
     return paper, hindsight
+
+
+def _names(instruction: str, name: str) -> bool:
+    return re.search(rf"\b{re.escape(name)}\b", instruction) is not None
 
 
 class ExpertBuffer:
@@ -100,6 +106,9 @@ class ExpertBuffer:
         batch_size: samples per ``sample()``.
         label_key: ``"label_paper"`` or ``"label_hindsight"``: the label that is balanced and exposed as ``label``.
         seed: seeds the sampler (its own generator, so sampling is reproducible).
+        in_memory: sample from a RAM copy (``LazyTensorStorage``) instead of the memmap: random gathers from
+            memmap files cost ~1 ms per key and batch, more than a head's training step. The memmap stays the
+            persisted form; ``save`` writes it either way.
     """
 
     def __init__(
@@ -110,12 +119,13 @@ class ExpertBuffer:
         batch_size: int = 256,
         label_key: str = "label_paper",
         seed: int = 0,
+        in_memory: bool = False,
     ) -> None:
         self.directory = Path(directory)
         self.capacity = capacity
         self.batch_size = batch_size
         self.label_key = label_key
-        self.storage = LazyMemmapStorage(capacity)
+        self.storage = LazyTensorStorage(capacity) if in_memory else LazyMemmapStorage(capacity)
         self.generator = torch.Generator().manual_seed(seed)  # the sampler's; checkpointed with the head
         self.buffer = TensorDictReplayBuffer(
             storage=self.storage,
@@ -157,18 +167,27 @@ class ExpertBuffer:
         return batch
 
     def save(self) -> None:
-        self.storage.dumps(self.directory / "buffer")
+        storage = self.storage
+        if not isinstance(storage, LazyMemmapStorage):
+            storage = LazyMemmapStorage(self.capacity)
+            storage.set(torch.arange(len(self)), self.storage[: len(self)])
+        storage.dumps(self.directory / "buffer")
 
     @classmethod
-    def load(cls, directory: str | Path, **kwargs: Any) -> ExpertBuffer:
+    def load(cls, directory: str | Path, *, in_memory: bool = False, **kwargs: Any) -> ExpertBuffer:
+        """The buffer ``save`` wrote under ``directory`` (read into RAM when ``in_memory``)."""
         directory = Path(directory)
         if not (directory / "buffer" / "storage_metadata.json").is_file():
             raise FileNotFoundError(
                 f"no expert buffer under {directory}: expected {directory / 'buffer'} written by ExpertBuffer.save; "
                 "run the 'expert' stage first (stage=expert)"
             )
-        buffer = cls(directory, **kwargs)
-        buffer.storage.loads(directory / "buffer")
+        on_disk = cls(directory, **kwargs)
+        on_disk.storage.loads(directory / "buffer")
+        if not in_memory:
+            return on_disk
+        buffer = cls(directory, in_memory=True, **kwargs)
+        buffer.buffer.extend(on_disk.storage[: len(on_disk)])
         return buffer
 
 
@@ -200,6 +219,7 @@ def collect_expert_episodes(
         expert.reset(env)
         instruction = env.episode_language_instruction
         steps, done, info = [], False, {"task_success": 0.0}
+        progress = 0.0
         while not done:
             action = expert.act(env)
             with torch.no_grad():
@@ -211,14 +231,16 @@ def collect_expert_episodes(
                     "visible": {obj["name"] for obj in observation.get("objects", ())},
                     "action": action,
                     "valid": bool(info["last_action_success"]),
+                    "progress": float(info["task_progress"]) > progress,
                     "feedback": info["env_feedback"],
                     "description": observation.get("description", ""),
                 }
             )
             observation = next_observation
+            progress = max(progress, float(info["task_progress"]))
         success = bool(info["task_success"])
         successes += success
-        paper, hindsight = label_episode(steps, success)
+        paper, hindsight = label_episode(steps, success, instruction)
         for t, step in enumerate(steps):
             rows.append(
                 {

@@ -7,6 +7,7 @@ output_dir: outputs/default           # everything the run writes goes here
 stage: all                            # all | expert | offline | online | eval
 restart_stage: null                   # null | expert | offline | online | eval: discard that stage's files, redo it
 progress: true                        # tqdm bars on long stages
+torch_threads: 1                      # intra-op threads; 1 suits the planner's tiny tensors, null = torch's default
 subsets: [base, common_sense, complex_instruction, spatial, long_horizon]
 
 env:
@@ -21,9 +22,10 @@ env:
 
 backbone:
   kind: planner                       # planner | hf
-  embedding_dim: 256                  # D of the planner's frozen encoder
+  embedding_dim: 320                  # D of the planner's frozen encoder (>= its 264 features)
   p_random_action: 0.1                # planner imperfection: chance per step of a random skill
   p_hallucinate: 0.1                  # planner imperfection: chance per step of navigating to an unseen object
+  p_distract: 0.0                     # planner imperfection: added random-skill chance per irrelevant context entry
   seed: 0
   # hf only (see configs/recipes/): a hub id or a local directory, and how to run it
   model: null
@@ -43,6 +45,8 @@ memory:
 reward:
   success_weight: 1.0                 # weight of r (task success) in R = r + 1[a valid]
   valid_weight: 1.0                   # weight of 1[a valid]
+  valid_offset: 1.0                   # dense term is 1[a valid] - offset: 0 valid, -1 invalid (0 = the paper's
+                                      # literal +1 per valid step, which pays an episode for lasting longer)
 
 expert:
   kind: oracle                        # oracle | openai | hf
@@ -58,22 +62,27 @@ expert:
   cache_dir: null                     # null = <output_dir>/expert/cache
 
 offline:
-  steps: 1500                         # Adam steps
+  steps: 600                          # Adam steps
   batch_size: 256                     # samples per step, class-balanced
   lr: 1.0e-3                          # the paper's learning rate
   hidden_dim: 256                     # μ's hidden width
   compare_labels: true                # also train head_hindsight on the other label rule and evaluate it
 
 online:
-  iterations: 40                      # collector batches (one Adam step each)
+  iterations: 60                      # collector batches (one Adam step each)
   episodes_per_batch: 32              # complete episodes per batch
-  lr: 1.0e-3
+  lr: 3.0e-3
   gamma: 0.95                         # discount of the Monte-Carlo return
   baseline: mean                      # mean | none
   normalize_advantage: true
   entropy_coeff: 0.01
   grad_clip: 1.0                      # max grad norm
   init: scratch                       # scratch | offline (start from head_offline)
+
+collector:
+  num_workers: 1                      # processes collecting online episodes (torchrl MultiSyncCollector when > 1)
+  sync: true                          # MultiSyncCollector (true) or MultiAsyncCollector (false)
+  backend: local                      # local | ray (torchrl's RayCollector; pip install -e '.[ray]')
 
 eval:
   methods: [none, complete, simple, head_offline, head_rl, random_offline, random_rl, novelty]

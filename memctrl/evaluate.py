@@ -8,6 +8,7 @@ serve the ``eval`` stage of ``python -m memctrl.train``.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import hydra
@@ -19,6 +20,7 @@ from tqdm import tqdm
 
 from memctrl.backbones.base import Backbone
 from memctrl.envs.memory_env import MemoryControlEnv
+from memctrl.experts.results import summarize_results, write_episode_result
 from memctrl.metrics import EpisodeRecord
 
 
@@ -31,11 +33,14 @@ def evaluate_gate(
     num_episodes: int,
     ask_agent_keep: bool = False,
     desc: str = "eval",
+    results_dir: Path | None = None,
 ) -> list[EpisodeRecord]:
     """Play the first ``num_episodes`` eval episodes of every subset with ``gate`` deciding b (deterministic).
 
     The horizon is ``cfg.memory.horizon``. Each episode index is counted once; sub-episodes that wrap past the
     last index are dropped. The backbone is reseeded per subset, so every gate meets the same random numbers.
+    With ``results_dir``, every episode is also written in EmbodiedBench's own format,
+    ``<results_dir>/<subset>/results/episode_{i}_final_res.json``, with a ``summary.json`` per subset.
     """
     records: list[EpisodeRecord] = []
     for i, subset in enumerate(subsets):
@@ -49,13 +54,24 @@ def evaluate_gate(
             ask_agent_keep=ask_agent_keep,
             num_envs=min(cfg.eval.num_envs, num_episodes),
         )
-        records.extend(_play(env, gate, subset, num_episodes, desc=f"{desc}/{subset}", progress=cfg.progress))
+        subset_dir = None if results_dir is None else results_dir / subset / "results"
+        records.extend(_play(env, gate, subset, num_episodes, desc=f"{desc}/{subset}", progress=cfg.progress,
+                             results_dir=subset_dir))  # fmt: skip
+        if subset_dir is not None:
+            summarize_results(subset_dir)
         env.close()
     return records
 
 
 def _play(
-    env: MemoryControlEnv, gate: TensorDictModule, subset: str, num_episodes: int, *, desc: str, progress: bool
+    env: MemoryControlEnv,
+    gate: TensorDictModule,
+    subset: str,
+    num_episodes: int,
+    *,
+    desc: str,
+    progress: bool,
+    results_dir: Path | None,
 ) -> list[EpisodeRecord]:
     batch = env.batch_size[0]
     done_episodes: dict[int, EpisodeRecord] = {}
@@ -78,6 +94,8 @@ def _play(
                             subset, index, bool(nxt["task_success"][k].item() > 0.5), steps[k], kept[k], invalid[k]
                         )
                         bar.update(1)
+                        if results_dir is not None:
+                            write_episode_result(results_dir, index, env.finished_infos[k])
                     steps[k] = kept[k] = invalid[k] = 0
             td = td_next
     bar.close()

@@ -41,6 +41,9 @@ def validate_config(cfg: DictConfig) -> None:
     _choice(cfg.logger.backend, LOGGER_BACKENDS, "logger.backend")
     _choice(cfg.online.baseline, ("mean", "none"), "online.baseline")
     _choice(cfg.online.init, ("scratch", "offline"), "online.init")
+    _choice(cfg.collector.backend, ("local", "ray"), "collector.backend")
+    if cfg.collector.num_workers < 1:
+        raise ValueError(f"collector.num_workers must be >= 1, got {cfg.collector.num_workers}")
     _choice(cfg.restart_stage, (None, "expert", "offline", "online", "eval"), "restart_stage")
     for subset in cfg.subsets:
         _choice(subset, SUBSETS, "subsets[...]")
@@ -51,7 +54,7 @@ def validate_config(cfg: DictConfig) -> None:
             raise ValueError(f"a horizon must be a positive int or null (unlimited), got {h!r}")
     if cfg.backbone.kind == "hf" and not cfg.backbone.model:
         raise ValueError("backbone.kind=hf needs backbone.model=<hub id or local directory>")
-    for key in ("expert.p_random", "backbone.p_random_action", "backbone.p_hallucinate"):
+    for key in ("expert.p_random", "backbone.p_random_action", "backbone.p_hallucinate", "backbone.p_distract"):
         value = OmegaConf.select(cfg, key)
         if not 0.0 <= value <= 1.0:
             raise ValueError(f"{key} must lie in [0, 1], got {value}")

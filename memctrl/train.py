@@ -37,7 +37,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from collectors.expert import ExpertBuffer, collect_expert_episodes
-from collectors.online import make_online_collector
+from collectors.online import MemoryEnvFactory, make_online_collector
 from losses import MemoryBCELoss, MemoryReinforceLoss
 from memctrl.backbones import make_backbone
 from memctrl.checkpoint import RunState, atomic_write_text, load_checkpoint, save_checkpoint
@@ -78,6 +78,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
             shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
         state.forget(cfg.restart_stage)
     torch.manual_seed(cfg.seed)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
     backbone = make_backbone(cfg.backbone)
     logger = make_logger(cfg, output_dir)
     stages = STAGE_ORDER if cfg.stage == "all" else (cfg.stage,)
@@ -151,7 +153,7 @@ def run_offline(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) -
     for rule in rules:
         name = "offline" if rule == cfg.expert.labels else f"offline_{rule}"
         buffer = ExpertBuffer.load(output_dir / "expert", batch_size=cfg.offline.batch_size,
-                                   label_key=f"label_{rule}", seed=cfg.seed)  # fmt: skip
+                                   label_key=f"label_{rule}", seed=cfg.seed, in_memory=True)  # fmt: skip
         buffer.balance()
         head = MemoryHead(backbone.embedding_dim, hidden_dim=cfg.offline.hidden_dim)
         loss_module = MemoryBCELoss(make_memory_actor(head))
@@ -193,9 +195,16 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
     checkpoint = output_dir / "checkpoints" / "online.pt"
     first = _resume(checkpoint, "online", head, optimizer)
     # A resumed run draws fresh episodes: the env's episode order is seeded by the iteration it starts at.
-    env = MemoryControlEnv.from_config(cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train",
-                                       seed=cfg.seed + first)  # fmt: skip
-    collector = make_online_collector(env, actor, episodes_per_batch=cfg.online.episodes_per_batch)
+    seed = cfg.seed + first
+    if cfg.collector.num_workers > 1 or cfg.collector.backend == "ray":
+        env = MemoryEnvFactory(OmegaConf.to_container(cfg, resolve=True), list(cfg.subsets), "train")
+    else:
+        env = MemoryControlEnv.from_config(cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train",
+                                           seed=seed)  # fmt: skip
+    collector = make_online_collector(
+        env, actor, episodes_per_batch=cfg.online.episodes_per_batch, num_workers=cfg.collector.num_workers,
+        sync=cfg.collector.sync, backend=cfg.collector.backend, seed=seed,
+    )  # fmt: skip
     try:
         bar = tqdm(initial=first, total=cfg.online.iterations, desc="online", disable=not cfg.progress)
         for iteration, batch in enumerate(collector, start=first):
@@ -295,6 +304,7 @@ def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Pa
         records = evaluate_gate(
             cfg, _gate(cfg, method, out, backbone, output_dir), backbone, subsets=cfg.subsets,
             num_episodes=cfg.eval.episodes, ask_agent_keep=method == "simple", desc=method,
+            results_dir=path.parent / method,
         )  # fmt: skip
         out[method] = summarize(records, cfg.subsets)
         atomic_write_text(path, json.dumps(out[method]))

@@ -9,8 +9,8 @@ from collectors.expert import ExpertBuffer, FallibleExpert, collect_expert_episo
 from tests.fakes import CountingEnv, EchoBackbone
 
 
-def _step(visible, action, valid):
-    return {"visible": set(visible), "action": action, "valid": valid}
+def _step(visible, action, valid, progress=False):
+    return {"visible": set(visible), "action": action, "valid": valid, "progress": progress}
 
 
 def test_paper_labels_positive_when_valid_or_episode_succeeded():
@@ -19,14 +19,16 @@ def test_paper_labels_positive_when_valid_or_episode_succeeded():
     assert label_episode(steps, success=True)[0] == [1.0, 1.0]
 
 
-def test_hindsight_labels_mark_observations_a_later_action_needed():
+def test_hindsight_labels_mark_first_sightings_of_what_is_needed_and_progress():
     steps = [
-        _step(["red ball", "grey door"], "turn left", True),  # shows the ball, needed at t=2 when out of view
-        _step(["blue key"], "turn left", True),  # the key is never used
-        _step([], "navigate to the red ball", True),
-        _step(["red ball"], "pick up the red ball", True),  # in view when needed: no memory was needed
+        _step(["red ball", "grey door"], "turn left", True),  # first sighting of the ball, needed at t=2
+        _step(["red ball", "blue key"], "turn left", True),  # ball already seen; the key is never needed
+        _step(["purple box"], "navigate to the red ball", True),  # the instruction names the purple box
+        _step(["red ball"], "pick up the red ball", True, progress=True),  # finished a subgoal
+        _step([], "turn right", True),
     ]
-    assert label_episode(steps, success=True)[1] == [1.0, 0.0, 0.0, 0.0]
+    _, hindsight = label_episode(steps, success=True, instruction="if you see a purple box, pick up the red ball")
+    assert hindsight == [1.0, 0.0, 1.0, 1.0, 0.0]
 
 
 def test_fallible_expert_replaces_actions_at_the_configured_rate():
@@ -44,12 +46,12 @@ def test_fallible_expert_replaces_actions_at_the_configured_rate():
         FallibleExpert(Always(), p_random=1.5)
 
 
-def _collect(tmp_path, label_key="label_paper"):
+def _collect(tmp_path, label_key="label_paper", failing=True):
     class Oracle:
         def reset(self, env): ...
         def act(self, env):  # odd episodes end on an invalid action, so they fail
             last = env.t == 2 + env.current_episode_index % 3
-            return "fly" if last and env.current_episode_index % 2 else "turn left"
+            return "fly" if failing and last and env.current_episode_index % 2 else "turn left"
 
         def update(self, info): ...
 
@@ -83,10 +85,12 @@ def test_buffer_balances_classes_and_survives_a_reload(tmp_path):
     torch.testing.assert_close(loaded.storage[: len(loaded)]["embedding"], data["embedding"])
     loaded.balance()
     assert abs(torch.cat([loaded.sample()["label"] for _ in range(10)]).mean().item() - 0.5) < 0.05
+    in_memory = ExpertBuffer.load(tmp_path / "expert", batch_size=400, in_memory=True)
+    torch.testing.assert_close(in_memory.storage[: len(in_memory)]["embedding"], data["embedding"])
 
 
 def test_single_class_buffer_says_what_to_change(tmp_path):
-    buffer, _, _ = _collect(tmp_path, label_key="label_hindsight")
+    buffer, _, _ = _collect(tmp_path, failing=False)  # an expert that never fails: no paper-rule negatives
     with pytest.raises(ValueError, match="raise expert.p_random"):
         buffer.balance()
 

@@ -23,6 +23,7 @@ def test_paper_reward_is_success_plus_valid_with_weights():
     assert paper_reward(1.0, 1.0) == 2.0
     assert paper_reward(0.0, 1.0) == 1.0
     assert paper_reward(1.0, 0.0, success_weight=2.0, valid_weight=0.5) == 2.0
+    assert paper_reward(0.0, 0.0, valid_offset=1.0) == -1.0 and paper_reward(1.0, 1.0, valid_offset=1.0) == 1.0
 
 
 def test_memory_follows_the_gate_and_the_env_sees_the_context():
@@ -50,7 +51,7 @@ def test_invalid_plan_is_an_invalid_action_not_a_crash():
     td = env.reset()
     td["action"] = torch.ones(1, 1)
     out = env.step(td)["next"]
-    assert out["action_valid"].item() == 0.0 and out["reward"].item() == 0.0
+    assert out["action_valid"].item() == 0.0 and out["reward"].item() == 0.0  # R = r + 1[a valid] = 0 + 0
 
 
 def test_partial_resets_restart_only_finished_sub_episodes():

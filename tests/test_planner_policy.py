@@ -4,6 +4,7 @@ resolved from exactly what the context holds, the simple keep rule, and better s
 from __future__ import annotations
 
 import copy
+import json
 
 import numpy as np
 import pytest
@@ -246,3 +247,17 @@ def test_memory_helps_no_memory_lt_horizon_three_lt_unlimited():
     full = np.mean([success_rate(s, None, keep=True) for s in SUBSETS])
     assert none <= 0.35 and full >= 0.6
     assert none + 0.1 < tight < full - 0.1
+
+
+def test_irrelevant_context_distracts_the_planner():
+    """p_distract: each context entry showing nothing the instruction names raises the random-skill chance."""
+    env = BabyAIEBEnv("base", render=False)
+    obs = env.reset(0)
+    instruction = env.episode_language_instruction
+    blank = MemoryEntry(observation={**obs, "objects": []}, action="turn left", feedback="ok", step=0)
+    planner = ContextPlanner(PlannerConfig(p_random_action=0.0, p_hallucinate=0.0, p_distract=0.1, seed=0))
+    focused = [planner.act(obs, instruction, [], env.language_skill_set) for _ in range(200)]
+    distracted = [planner.act(obs, instruction, [blank] * 5, env.language_skill_set) for _ in range(400)]
+    assert len({json.dumps(r["executable_plan"]) for r in focused}) == 1  # no context: always the plan
+    plans = [r["reasoning_and_reflection"] for r in distracted]
+    assert 0.4 < sum(p == "I try something different." for p in plans) / len(plans) < 0.6  # 5 x 0.1 = 0.5

@@ -19,6 +19,7 @@ def make_backbone(cfg: Any) -> Backbone:
             embedding_dim=cfg.embedding_dim,
             p_random_action=cfg.p_random_action,
             p_hallucinate=cfg.p_hallucinate,
+            p_distract=cfg.p_distract,
             seed=cfg.seed,
         )
     if cfg.kind == "hf":

@@ -1,8 +1,9 @@
 """A frozen, deterministic encoder of an observation and an instruction: the CPU planner's "embedding".
 
-It stands in for an MLLM's pooled hidden state so that μ can be trained on a CPU. Features (240 of them):
+It stands in for an MLLM's pooled hidden state so that μ can be trained on a CPU. Features (264 of them):
 
-- the view: which (colour, type) objects are visible, door states, and a histogram of the 7×7 symbolic grid;
+- the view: how close each visible (colour, type) object is (1 / (1 + distance)), which one is right ahead,
+  door states, and a histogram of the 7×7 symbolic grid;
 - what the agent carries;
 - the instruction: the (colour, type) pairs, lone types and lone colours it mentions, plus a hashed word bag;
 - the description: a hashed word bag;
@@ -28,7 +29,7 @@ N_GRID_TYPES = 11  # minigrid.core.constants.OBJECT_TO_IDX
 HASH_BUCKETS = 64
 _PAIR = re.compile(r"\b(" + "|".join(COLORS) + r") (" + "|".join(TYPES) + r")s?\b")
 _WORD = re.compile(r"[a-z]+")
-N_FEATURES = 24 + 18 + 24 + 24 + 4 + 6 + HASH_BUCKETS + HASH_BUCKETS + N_GRID_TYPES + 1
+N_FEATURES = 24 + 24 + 18 + 24 + 24 + 4 + 6 + HASH_BUCKETS + HASH_BUCKETS + N_GRID_TYPES + 1
 
 
 def _pair_index(color: str, kind: str) -> int:
@@ -46,13 +47,13 @@ class ObservationEncoder:
     """``(observation, instruction) -> (D,)`` float tensor; frozen (no parameters), deterministic.
 
     Args:
-        embedding_dim: D; at least the number of features (240).
+        embedding_dim: D; at least the number of features (264).
 
     Keyword Args:
         seed: seed of the fixed orthogonal rotation.
     """
 
-    def __init__(self, embedding_dim: int = 256, *, seed: int = 0) -> None:
+    def __init__(self, embedding_dim: int = 320, *, seed: int = 0) -> None:
         if embedding_dim < N_FEATURES:
             raise ValueError(f"embedding_dim must be >= {N_FEATURES} (the number of features), got {embedding_dim}")
         self.embedding_dim = embedding_dim
@@ -64,10 +65,12 @@ class ObservationEncoder:
     def features(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
         """The unrotated ``(N_FEATURES,)`` feature vector."""
         view = np.zeros(24, dtype=np.float32)
+        ahead = np.zeros(24, dtype=np.float32)
         doors = np.zeros((len(COLORS), len(DOOR_STATES)), dtype=np.float32)
         for obj in observation.get("objects", ()):
             if obj["color"] in COLORS and obj["type"] in TYPES:
-                view[_pair_index(obj["color"], obj["type"])] = 1.0
+                view[_pair_index(obj["color"], obj["type"])] = 1.0 / (1.0 + obj.get("distance", 0))
+                ahead[_pair_index(obj["color"], obj["type"])] = float(obj.get("direction") == "ahead")
                 if obj["type"] == "door" and obj.get("state") in DOOR_STATES:
                     doors[COLORS.index(obj["color"]), DOOR_STATES.index(obj["state"])] = 1.0
         carrying = np.zeros(24, dtype=np.float32)
@@ -81,7 +84,7 @@ class ObservationEncoder:
             grid = grid.astype(np.float32) / max(1, np.asarray(symbolic)[..., 0].size)
         first = np.array([float(observation.get("env_step", 1) == 0)], dtype=np.float32)
         return np.concatenate(
-            [view, doors.ravel(), carrying, self._instruction_features(instruction),
+            [view, ahead, doors.ravel(), carrying, self._instruction_features(instruction),
              _hash_bag(observation.get("description", "")), grid, first]
         )
 

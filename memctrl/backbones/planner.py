@@ -28,19 +28,23 @@ class PlannerBackbone:
         embedding_dim: D of the encoder.
         p_random_action: chance per step of a uniformly random skill.
         p_hallucinate: chance per step of navigating to an instruction object the planner has not seen.
+        p_distract: added chance of a random skill per context entry showing nothing the instruction names.
         seed: seeds the planner's imperfections and the encoder's rotation.
     """
 
     def __init__(
         self,
         *,
-        embedding_dim: int = 256,
+        embedding_dim: int = 320,
         p_random_action: float = 0.1,
         p_hallucinate: float = 0.1,
+        p_distract: float = 0.0,
         seed: int = 0,
     ) -> None:
         self.planner = ContextPlanner(
-            PlannerConfig(p_random_action=p_random_action, p_hallucinate=p_hallucinate, seed=seed)
+            PlannerConfig(
+                p_random_action=p_random_action, p_hallucinate=p_hallucinate, p_distract=p_distract, seed=seed
+            )
         )
         self.encoder = ObservationEncoder(embedding_dim, seed=seed)
         self.embedding_dim = embedding_dim

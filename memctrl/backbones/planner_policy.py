@@ -20,7 +20,10 @@ Imperfections (``PlannerConfig``) mimic a weak MLLM, each drawn per call:
 
 - ``p_random_action``: a uniformly random skill from the episode's list instead of the planned one;
 - ``p_hallucinate``: navigate to an object or door the instruction mentions that it has NOT seen (as if it
-  knew where it is); under BabyAI-EB's memory rule this is an invalid action.
+  knew where it is); under BabyAI-EB's memory rule this is an invalid action;
+- ``p_distract``: each context entry that shows nothing the instruction names adds this much to the chance of a
+  random skill (capped at ``max_distraction``): irrelevant context degrades a small model's choices (the paper's
+  "complete memory floods the MLLM with too much context"; Du et al., 2025, "context length alone hurts").
 
 Without memory it forgets keys it passed, the objects it must put things next to, the starting view, the
 condition it saw and the goals it finished, so memory selection matters to it.
@@ -63,15 +66,19 @@ class PlannerConfig:
     Args:
         p_random_action: chance per call of a uniformly random skill.
         p_hallucinate: chance per call of navigating to an instruction object it has not seen.
+        p_distract: added chance of a random skill per context entry showing nothing the instruction names.
+        max_distraction: cap on the chance that distraction adds.
         seed: seeds the planner's random generator.
     """
 
     p_random_action: float = 0.1
     p_hallucinate: float = 0.1
+    p_distract: float = 0.0
+    max_distraction: float = 0.5
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("p_random_action", "p_hallucinate"):
+        for name in ("p_random_action", "p_hallucinate", "p_distract", "max_distraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be a probability in [0, 1]")
 
@@ -175,11 +182,14 @@ class ContextPlanner:
         parsed = _parse(instruction)
         # One draw decides the imperfection, so the generator advances the same way whatever is planned.
         draw = self.rng.random()
-        unseen = [n for n in parsed.mentioned_names() if n not in knowledge.objects]
+        mentioned = parsed.mentioned_names()
+        unseen = [n for n in mentioned if n not in knowledge.objects]
         unseen = [n for n in unseen if f"navigate to the {n}" in action_names]
-        if draw < self.config.p_random_action:
+        irrelevant = sum(not any(o["name"] in mentioned for o in e.observation["objects"]) for e in context)
+        p_random = self.config.p_random_action + min(self.config.max_distraction, self.config.p_distract * irrelevant)
+        if draw < p_random:
             name, reason = str(self.rng.choice(list(action_names))), "I try something different."
-        elif draw < self.config.p_random_action + self.config.p_hallucinate and unseen:
+        elif draw < p_random + self.config.p_hallucinate and unseen:
             target = str(self.rng.choice(unseen))
             name, reason = f"navigate to the {target}", f"The {target} must be around here."
         else:

@@ -20,6 +20,7 @@ Monte-Carlo over complete episodes).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
@@ -37,10 +38,21 @@ EMPTY_PLAN = ""  # handed to the embodied env when no valid action could be deco
 
 
 def paper_reward(
-    task_success: float, action_valid: float, *, success_weight: float = 1.0, valid_weight: float = 1.0
+    task_success: float,
+    action_valid: float,
+    *,
+    success_weight: float = 1.0,
+    valid_weight: float = 1.0,
+    valid_offset: float = 0.0,
 ) -> float:
-    """The paper's reward ``R(r, a) = r + 1[a ∈ A]``, each term weighted."""
-    return success_weight * task_success + valid_weight * action_valid
+    """The paper's reward ``R(r, a) = r + 1[a ∈ A]``, each term weighted.
+
+    ``valid_offset`` shifts the dense term to ``1[a ∈ A] − valid_offset``. Summed over an episode the literal
+    +1 per valid step pays for long episodes (30 valid steps that fail outscore 8 that succeed), so the
+    default config sets it to 1: 0 for a valid action, −1 for an invalid one, the "negative dense reward on
+    invalid actions" of the paper's Figure 6.
+    """
+    return success_weight * task_success + valid_weight * (action_valid - valid_offset)
 
 
 class MemoryControlEnv(EnvBase):
@@ -57,7 +69,7 @@ class MemoryControlEnv(EnvBase):
         memory_rule: tell the embodied env what the context holds (BabyAI-EB's rule that one can only navigate
             to what one has seen); ``False`` hands it nothing and the rule is off.
         ask_agent_keep: compute ``agent_keep`` (one extra agent call per step; only μ_Simple needs it).
-        success_weight, valid_weight: the reward weights.
+        success_weight, valid_weight, valid_offset: the reward's weights and dense offset (``paper_reward``).
         seed: seeds the random episode order.
 
     Examples:
@@ -65,7 +77,7 @@ class MemoryControlEnv(EnvBase):
         >>> from memctrl.backbones.planner import PlannerBackbone
         >>> env = MemoryControlEnv([BabyAIEBEnv(render=False) for _ in range(2)], PlannerBackbone(), horizon=4)
         >>> env.rollout(3)["embedding"].shape
-        torch.Size([2, 3, 256])
+        torch.Size([2, 3, 320])
     """
 
     def __init__(
@@ -79,6 +91,7 @@ class MemoryControlEnv(EnvBase):
         ask_agent_keep: bool = False,
         success_weight: float = 1.0,
         valid_weight: float = 1.0,
+        valid_offset: float = 0.0,
         seed: int = 0,
     ) -> None:
         if episodes not in ("sequential", "random"):
@@ -95,6 +108,7 @@ class MemoryControlEnv(EnvBase):
         self.ask_agent_keep = ask_agent_keep
         self.success_weight = success_weight
         self.valid_weight = valid_weight
+        self.valid_offset = valid_offset
         self._rng = np.random.default_rng(seed)
         self._next_episode = 0
         dim = backbone.embedding_dim
@@ -110,6 +124,11 @@ class MemoryControlEnv(EnvBase):
             batch_size=[batch],
         )
         self._descriptions = [""] * batch
+        # Per sub-episode: the step infos of the running episode, and of the last finished one (for
+        # EmbodiedBench's per-episode result files).
+        self._infos: list[list[dict[str, Any]]] = [[] for _ in envs]
+        self._started = [0.0] * batch
+        self.finished_infos: list[list[dict[str, Any]]] = [[] for _ in envs]
         self.observation_spec = Composite(
             embedding=Unbounded((batch, dim)),
             max_similarity=Unbounded((batch, 1)),
@@ -159,6 +178,7 @@ class MemoryControlEnv(EnvBase):
             ask_agent_keep=ask_agent_keep,
             success_weight=cfg.reward.success_weight,
             valid_weight=cfg.reward.valid_weight,
+            valid_offset=cfg.reward.valid_offset,
             seed=cfg.seed if seed is None else seed,
         )
 
@@ -173,6 +193,8 @@ class MemoryControlEnv(EnvBase):
             index = self._pick_episode(k)
             self._observations[k] = self.envs[k].reset(episode_index=index)
             self.banks[k].clear()
+            self._infos[k] = []
+            self._started[k] = time.perf_counter()
             self._state["episode_index"][k] = index
             self._state["task_success"][k] = 0.0
             self._state["action_valid"][k] = 1.0
@@ -190,7 +212,11 @@ class MemoryControlEnv(EnvBase):
             plan = decode_plan(self._responses[k], list(env.language_skill_set))
             action = plan[0] if plan else EMPTY_PLAN
             context = [entry.observation for entry in bank.context()] if self.memory_rule else None
-            next_observation, _, env_done, info = env.step(action, reasoning=self._responses[k], context=context)
+            next_observation, env_reward, env_done, info = env.step(
+                action, reasoning=self._responses[k], context=context
+            )
+            elapsed = time.perf_counter() - self._started[k]
+            self._infos[k].append({"episode_elapsed_seconds": elapsed, **info, "reward": float(env_reward)})
             valid = float(info["last_action_success"])
             entry = MemoryEntry(
                 observation=observation,
@@ -203,13 +229,16 @@ class MemoryControlEnv(EnvBase):
             update_memory(bank, entry, bool(keep[k]))
             success = float(info["task_success"])
             reward[k] = paper_reward(
-                success, valid, success_weight=self.success_weight, valid_weight=self.valid_weight
-            )
+                success, valid, success_weight=self.success_weight, valid_weight=self.valid_weight,
+                valid_offset=self.valid_offset,
+            )  # fmt: skip
             self._state["task_success"][k] = success
             self._state["action_valid"][k] = valid
             self._observations[k] = next_observation
             done[k] = bool(env_done)
-            if not env_done:
+            if env_done:
+                self.finished_infos[k] = self._infos[k]
+            else:
                 running.append(k)
         for k in set(range(batch)) - set(running):
             self._state["embedding"][k] = 0.0
