@@ -1,0 +1,175 @@
+"""Agent steps per second of HFBackbone, batched vs one episode at a time, and the memory head's share of a step.
+
+A step is one ``act_and_embed`` per episode: one prefill that yields the embedding, then greedy generation from
+its cache. "batched" serves B episodes with one call; "sequential" makes B calls of one episode each, on the same
+observations, contexts and action lists, so both do the same work. The head is the paper's 3-layer MLP μ,
+timed on the step's ``(B, D)`` embeddings.
+
+    python benchmarks/backbone_throughput.py                     # tiny random Qwen2.5-VL on the CPU
+    python benchmarks/backbone_throughput.py --device cuda --dtype bfloat16 --hidden-size 1536 --layers 12 \\
+        --heads 12 --vision-hidden-size 512 --vision-layers 8 --image-side 448 --max-new-tokens 64  # see gpu_check.sh
+
+Prints a table, then ``head_share_b8: PCT``, then the headline ``batched_speedup_b8: VALUE`` last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+# The tiny checkpoints are built by the tests' helper; a benchmark must not need the hub either.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from tiny_models import KINDS, build_tiny_model, sample_observation  # noqa: E402
+
+from memctrl.backbones.hf import HFBackbone  # noqa: E402
+from memctrl.memory import MemoryEntry  # noqa: E402
+
+INSTRUCTION = "pick up the red ball, then put it next to the blue box"
+COLORS = ("red", "green", "blue", "purple", "yellow", "grey")
+# A BabyAI-EB-sized action list: 6 colours x (ball, key, box) x (navigate, pick up) + doors + turns.
+ACTION_NAMES = (
+    [
+        f"{verb} the {color} {kind}"
+        for verb in ("navigate to", "pick up")
+        for color in COLORS
+        for kind in ("ball", "key", "box")
+    ]
+    + [f"{verb} the {color} door" for verb in ("open", "go through") for color in COLORS[:3]]
+    + ["put down the object in hand", "turn left", "turn right"]
+)
+
+
+def episodes(batch: int, image_px: int, horizon: int) -> tuple[list, list, list, list]:
+    """B synthetic episodes mid-way: a current observation and ``horizon`` kept entries each."""
+    observations = [sample_observation(step=horizon, side=image_px, seed=i) for i in range(batch)]
+    contexts = [
+        [
+            MemoryEntry(
+                sample_observation(step=t, side=image_px, seed=100 * i + t),
+                ACTION_NAMES[(i + t) % 20],
+                "Last action executed successfully.",
+                step=t,
+            )
+            for t in range(horizon)
+        ]
+        for i in range(batch)
+    ]
+    return observations, [INSTRUCTION] * batch, contexts, [ACTION_NAMES] * batch
+
+
+def time_steps(
+    backbone: HFBackbone, batch: int, steps: int, sequential: bool, args
+) -> tuple[float, torch.Tensor]:
+    """Median seconds per step (after one warm-up step; the median resists a busy shared CPU) and embeddings."""
+    observations, instructions, contexts, names = episodes(batch, args.obs_px, args.horizon)
+
+    def step() -> torch.Tensor:
+        if sequential:
+            return torch.cat(
+                [
+                    backbone.act_and_embed([o], [i], [c], [n])[1]
+                    for o, i, c, n in zip(observations, instructions, contexts, names, strict=True)
+                ]
+            )
+        return backbone.act_and_embed(observations, instructions, contexts, names)[1]
+
+    embeddings = step()  # warm-up: allocator, kernels, processor caches
+    seconds = []
+    for _ in range(steps):
+        _sync(backbone)
+        start = time.perf_counter()
+        embeddings = step()
+        _sync(backbone)
+        seconds.append(time.perf_counter() - start)
+    return statistics.median(seconds), embeddings
+
+
+def head_seconds(embeddings: torch.Tensor, repeats: int = 200) -> float:
+    """Seconds for one forward of μ on a step's ``(B, D)`` embeddings (where the collector runs it)."""
+    dim = embeddings.shape[1]
+    head = nn.Sequential(nn.Linear(dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1))
+    with torch.no_grad():
+        head(embeddings)
+        start = time.perf_counter()
+        for _ in range(repeats):
+            head(embeddings)
+    return (time.perf_counter() - start) / repeats
+
+
+def _sync(backbone: HFBackbone) -> None:
+    if backbone.model.device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--kind", choices=KINDS, default="qwen2_5_vl")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="float32")
+    parser.add_argument("--hidden-size", type=int, default=64)
+    parser.add_argument("--layers", type=int, default=2)
+    parser.add_argument("--heads", type=int, default=2)
+    parser.add_argument("--vision-hidden-size", type=int, default=32)
+    parser.add_argument("--vision-layers", type=int, default=2)
+    parser.add_argument(
+        "--image-side", type=int, default=None, help="processor image side, px (multiple of 28)"
+    )
+    parser.add_argument(
+        "--obs-px", type=int, default=224, help="head_rgb side of the synthetic observations, px"
+    )
+    parser.add_argument(
+        "--max-new-tokens", type=int, default=256, help="an EmbodiedBench answer is 300-600 tokens"
+    )
+    parser.add_argument("--horizon", type=int, default=3, help="kept entries in each episode's context")
+    parser.add_argument("--steps", type=int, default=3, help="timed steps per configuration")
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8])
+    # Tiny ops gain little from more threads, and on a shared CPU OpenMP's spinning barriers stall for seconds.
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if 8 not in args.batches:
+        parser.error("--batches must include 8 (the headline figure is at B = 8)")
+
+    with tempfile.TemporaryDirectory() as directory:
+        build_tiny_model(
+            args.kind, Path(directory) / args.kind, hidden_size=args.hidden_size, num_hidden_layers=args.layers,
+            num_attention_heads=args.heads, vision_hidden_size=args.vision_hidden_size,
+            vision_layers=args.vision_layers, image_side=args.image_side,
+        )  # fmt: skip
+        image_size = args.image_side or (56 if args.kind != "gemma3" else 28)
+        backbone = HFBackbone(
+            str(Path(directory) / args.kind), dtype=args.dtype, device=args.device,
+            max_new_tokens=args.max_new_tokens, image_size=image_size,
+        )  # fmt: skip
+        params = sum(p.numel() for p in backbone.model.parameters())
+        device = torch.cuda.get_device_name() if backbone.model.device.type == "cuda" else "cpu"
+        print(
+            f"model: random {args.kind}, {params / 1e6:.1f} M params, {args.dtype}, on {device}; "
+            f"D = {backbone.embedding_dim}, {len(ACTION_NAMES)} actions, context {args.horizon}, "
+            f"max_new_tokens {args.max_new_tokens}, torch threads {torch.get_num_threads()}"
+        )
+        print(f"{'B':>3} {'mode':>10} {'s/step':>9} {'agent steps/s':>14}")
+        rates: dict[tuple[int, str], float] = {}
+        head_share = 0.0
+        for batch in args.batches:
+            for mode in ("sequential", "batched"):
+                seconds, embeddings = time_steps(backbone, batch, args.steps, mode == "sequential", args)
+                rates[batch, mode] = batch / seconds
+                print(f"{batch:>3} {mode:>10} {seconds:>9.4f} {batch / seconds:>14.2f}")
+                if batch == 8 and mode == "batched":
+                    head_share = head_seconds(embeddings) / seconds
+        for batch in (b for b in args.batches if b != 8):
+            print(f"batched_speedup_b{batch}: {rates[batch, 'batched'] / rates[batch, 'sequential']:.2f}")
+        print(f"head_share_b8: {100 * head_share:.4f}%  (3-layer MLP forward on (8, D) vs one batched step)")
+        print(f"batched_speedup_b8: {rates[8, 'batched'] / rates[8, 'sequential']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

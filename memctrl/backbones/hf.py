@@ -1,0 +1,388 @@
+"""Any Hugging Face image-text-to-text MLLM as the frozen agent M (Qwen2.5-VL, Qwen2-VL, Gemma-3, ...).
+
+One env step costs one prefill. ``act_and_embed`` renders B per-episode chats (prompts.py), left-pads them into
+one batch and runs ``generate`` for one token with ``output_hidden_states=[embedding_layer]``: that call is a
+single forward over the prompts, and the one layer of hidden states it keeps (transformers 5 selects by index)
+gives the embedding μ reads. A second ``generate`` continues from that call's KV cache (``cache=``, the full
+sequences as ``input_ids``), so its first forward sees only the new token.
+Letting ``generate`` do the prefill, rather than calling the model by hand, keeps each family's own position ids
+(Qwen's 3-D M-RoPE with ``rope_deltas``; left-padding-aware positions for Gemma-3) and masks (Gemma-3's
+bidirectional attention over image tokens): the two calls produce exactly the tokens a single ``generate`` does
+(tested). Only the first call returns hidden states, so decode steps keep none.
+
+The embedding pools the hidden states at ``embedding_layer`` (HF's ``hidden_states`` index: 0 is the input
+embeddings, -1 the final normed layer) over the prompt up to the end of the current image's tokens: the chat
+template's opening, the instruction, the observation's description and the image (prompts.py puts these first).
+Causal attention makes that span independent of the action list and the memory, so ``embed`` (which prefills only
+that span) and ``act_and_embed`` give the same embedding for the same ``(O_c, I)``.
+
+Decoding is greedy (EmbodiedBench runs local models at temperature 0), so batched and one-at-a-time calls give
+the same responses up to floating-point ties.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from PIL import Image
+from transformers import AutoConfig, AutoModelForImageTextToText, AutoProcessor, GenerationConfig
+from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
+
+from memctrl.backbones import prompts
+from memctrl.backbones.decoding import parse_yes_no
+from memctrl.memory import MemoryEntry
+
+DTYPES: dict[str, torch.dtype | str] = {
+    "auto": "auto",  # the checkpoint's own dtype
+    "float32": torch.float32,
+    "bfloat16": torch.bfloat16,
+    "float16": torch.float16,
+}
+POOLINGS = ("last", "mean")
+# The constructor's keyword arguments, i.e. the keys a ``backbone:`` block may set for kind "hf".
+HF_KEYS = (
+    "model",
+    "dtype",
+    "device",
+    "attn_implementation",
+    "trust_remote_code",
+    "embedding_layer",
+    "pooling",
+    "max_new_tokens",
+    "context_images",
+    "image_size",
+)
+PLANNER_KEYS = ("embedding_dim", "p_random_action", "p_hallucinate", "p_distract", "seed")  # D comes from the model here
+KEEP_MAX_NEW_TOKENS = 8  # the μ_Simple answer is one word; a chat model may add a period or "Yes, because"
+
+
+class HFBackbone:
+    """A frozen Hugging Face MLLM implementing the ``Backbone`` protocol.
+
+    Args:
+        model: a hub id (``"Qwen/Qwen2.5-VL-7B-Instruct"``) or a local ``save_pretrained`` directory.
+
+    Keyword Args:
+        dtype: ``"auto"`` (the checkpoint's), ``"float32"``, ``"bfloat16"`` or ``"float16"``.
+        device: where the model runs (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
+        attn_implementation: passed to ``from_pretrained`` (``"sdpa"``, ``"eager"``, ``"flash_attention_2"``);
+            ``None`` lets transformers choose.
+        trust_remote_code: allow a checkpoint's own Python code. Off unless turned on.
+        embedding_layer: which entry of ``hidden_states`` the embedding pools (0 = input embeddings, -1 = last).
+        pooling: ``"last"`` (the current image's last token) or ``"mean"`` (every token up to it).
+        max_new_tokens: the most tokens one response may have.
+        context_images: also show the images of the last k kept observations; 0 shows none.
+        image_size: observations' ``head_rgb`` (any size) are resized to ``image_size × image_size`` pixels before
+            the processor sees them.
+
+    Examples:
+        >>> backbone = HFBackbone("/models/Qwen2.5-VL-7B-Instruct", dtype="bfloat16", device="cuda")  # doctest: +SKIP
+        >>> texts, emb = backbone.act_and_embed(observations, instructions, contexts, action_names)  # doctest: +SKIP
+        >>> emb.shape == (len(observations), backbone.embedding_dim)  # doctest: +SKIP
+        True
+    """
+
+    def __init__(
+        self,
+        model: str,
+        *,
+        dtype: str = "auto",
+        device: str = "cpu",
+        attn_implementation: str | None = None,
+        trust_remote_code: bool = False,
+        embedding_layer: int = -1,
+        pooling: Literal["last", "mean"] = "last",
+        max_new_tokens: int = 512,
+        context_images: int = 0,
+        image_size: int = 448,
+    ) -> None:
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype {dtype!r} is not supported; valid: {sorted(DTYPES)}")
+        if pooling not in POOLINGS:
+            raise ValueError(f"pooling {pooling!r} is not supported; valid: {POOLINGS}")
+        for name, value, least in (
+            ("max_new_tokens", max_new_tokens, 1),
+            ("context_images", context_images, 0),
+        ):
+            if value < least:
+                raise ValueError(f"{name} must be >= {least}, got {value}")
+        if image_size < 1:
+            raise ValueError(f"image_size must be a positive number of pixels, got {image_size}")
+        self.name = model
+        self.pooling = pooling
+        self.max_new_tokens = max_new_tokens
+        self.context_images = context_images
+        self.image_size = image_size
+
+        config = _load_config(model, trust_remote_code)
+        _check_image_text_to_text(model, config, trust_remote_code)
+        text_config = config.get_text_config()
+        self.embedding_dim: int = text_config.hidden_size
+        num_states = text_config.num_hidden_layers + 1
+        if not -num_states <= embedding_layer < num_states:
+            raise ValueError(
+                f"embedding_layer {embedding_layer} is out of range for {model!r}, whose hidden_states has "
+                f"{num_states} entries; valid: {-num_states} .. {num_states - 1}"
+            )
+        self.embedding_layer = embedding_layer
+
+        self.processor = AutoProcessor.from_pretrained(model, trust_remote_code=trust_remote_code)
+        # Decoder-only batches pad on the left, so every row's last position is its last prompt token.
+        self.processor.tokenizer.padding_side = "left"
+        self.model = AutoModelForImageTextToText.from_pretrained(
+            model,
+            config=config,
+            dtype=DTYPES[dtype],
+            attn_implementation=attn_implementation,
+            trust_remote_code=trust_remote_code,
+        ).to(device)
+        # Frozen: no gradients, no dropout; every forward below also runs under inference_mode.
+        self.model.requires_grad_(False).eval()
+        self.image_token_id: int = config.image_token_id
+        generation = self.model.generation_config
+        eos = (
+            generation.eos_token_id
+            if generation.eos_token_id is not None
+            else self.processor.tokenizer.eos_token_id
+        )
+        self._eos_ids = [eos] if isinstance(eos, int) else list(eos)
+        pad = generation.pad_token_id
+        if pad is None:
+            pad = self.processor.tokenizer.pad_token_id
+        self._pad_id = pad if pad is not None else self._eos_ids[0]
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any]) -> HFBackbone:
+        """Build from a ``backbone:`` config block (a dict or an OmegaConf node).
+
+        ``kind`` may be present and must be ``"hf"``. The planner's keys (:data:`PLANNER_KEYS`), which share the
+        block in ``configs/default.yaml``, are ignored; any other key must be a constructor argument.
+        """
+        params = {key: value for key, value in dict(cfg).items() if key not in PLANNER_KEYS}
+        kind = params.pop("kind", "hf")
+        if kind != "hf":
+            raise ValueError(f"HFBackbone.from_config got backbone.kind={kind!r}; it builds kind 'hf' only")
+        if unknown := sorted(set(params) - set(HF_KEYS)):
+            raise ValueError(
+                f"unknown backbone keys {unknown} for kind 'hf'; valid: {sorted({'kind', *HF_KEYS})}"
+            )
+        if not params.get("model"):
+            raise ValueError("backbone.model is required for kind 'hf': a hub id or a local directory")
+        return cls(**params)
+
+    # --- the Backbone protocol -------------------------------------------------------------------------------
+
+    def embed(self, observation: dict[str, Any], instruction: str) -> torch.Tensor:
+        """The ``(D,)`` embedding of one observation under one instruction (one prefill, no generation)."""
+        return self.embed_batch([observation], [instruction])[0]
+
+    def embed_batch(
+        self, observations: Sequence[dict[str, Any]], instructions: Sequence[str]
+    ) -> torch.Tensor:
+        """``(B, D)`` embeddings, equal to those ``act_and_embed`` gives for the same observations and instructions."""
+        chats = [
+            prompts.embed_messages(obs, instr) for obs, instr in zip(observations, instructions, strict=True)
+        ]
+        return self._run(chats, max_new_tokens=0)[1]
+
+    def act(
+        self,
+        observation: dict[str, Any],
+        instruction: str,
+        context: Sequence[MemoryEntry],
+        action_names: Sequence[str],
+    ) -> str:
+        """The raw response (EmbodiedBench JSON) for one episode; decode it with ``decode_plan``."""
+        return self.act_and_embed([observation], [instruction], [context], [action_names])[0][0]
+
+    def act_and_embed(
+        self,
+        observations: Sequence[dict[str, Any]],
+        instructions: Sequence[str],
+        contexts: Sequence[Sequence[MemoryEntry]],
+        action_names: Sequence[Sequence[str]],
+    ) -> tuple[list[str], torch.Tensor]:
+        """Responses for B episodes and their ``(B, D)`` float32 CPU embeddings, from one batched prefill.
+
+        Args:
+            observations: each episode's current observation (``head_rgb`` uint8 ``H×W×3``, ``description``).
+            instructions: each episode's instruction.
+            contexts: each episode's memory context (``MemoryBank.context()``), oldest first.
+            action_names: each episode's action names (ids are positions).
+        """
+        if not len(observations) == len(instructions) == len(contexts) == len(action_names):
+            raise ValueError(
+                f"batch sizes differ: {len(observations)} observations, {len(instructions)} instructions, "
+                f"{len(contexts)} contexts, {len(action_names)} action lists"
+            )
+        chats = [
+            prompts.action_messages(obs, instr, ctx, names, context_images=self.context_images)
+            for obs, instr, ctx, names in zip(observations, instructions, contexts, action_names, strict=True)
+        ]
+        return self._run(chats, max_new_tokens=self.max_new_tokens)
+
+    def should_keep(
+        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
+    ) -> bool:
+        """μ_Simple: the MLLM's own yes/no on storing the observation; an answer that is neither keeps nothing."""
+        return self.should_keep_batch([observation], [instruction], [context])[0]
+
+    def should_keep_batch(
+        self,
+        observations: Sequence[dict[str, Any]],
+        instructions: Sequence[str],
+        contexts: Sequence[Sequence[MemoryEntry]],
+    ) -> list[bool]:
+        """:meth:`should_keep` for B episodes in one batched prefill and generate.
+
+        An unreadable answer is ``False`` (b = 0), so a model that cannot follow the question degrades to the
+        ``none`` gate, not to ``complete``.
+        """
+        chats = [
+            prompts.keep_messages(obs, instr, ctx)
+            for obs, instr, ctx in zip(observations, instructions, contexts, strict=True)
+        ]
+        texts, _ = self._run(chats, max_new_tokens=KEEP_MAX_NEW_TOKENS)
+        return [parse_yes_no(text) is True for text in texts]
+
+    def reseed(self, seed: int) -> None:
+        """Nothing to restart: decoding is greedy, so the agent draws no random numbers."""
+
+    # --- one prefill, then generation from its cache -----------------------------------------------------------
+
+    def _run(self, chats: list[prompts.ChatPrompt], max_new_tokens: int) -> tuple[list[str], torch.Tensor]:
+        """Responses of up to ``max_new_tokens`` tokens (0: none) and the ``(B, D)`` embeddings."""
+        inputs = self._encode(chats)
+        prompt_len = inputs["input_ids"].shape[1]
+        with torch.inference_mode():
+            prefill = self.model.generate(
+                **inputs, generation_config=self._generation_config(1, prefill=True)
+            )
+            # (B, L, D): the prompt's hidden states at embedding_layer, from the one prefill forward.
+            hidden = prefill.hidden_states[0][self.embedding_layer]
+            pooled = self._pool(hidden, inputs["input_ids"], inputs["attention_mask"])  # (B, D)
+            sequences, cache = prefill.sequences, prefill.cache  # (B, L + 1): the prompt and token 1
+            del prefill, hidden  # free the (B, L, D) hidden states before decoding
+            tokens = sequences[:, prompt_len:]  # (B, 1)
+            if max_new_tokens > 1 and not self._ended(tokens).all():
+                mask = inputs["attention_mask"]
+                rest = self.model.generate(
+                    input_ids=sequences,
+                    attention_mask=torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1),
+                    cache=cache,
+                    generation_config=self._generation_config(max_new_tokens - 1),
+                )
+                tokens = rest[:, prompt_len:]  # (B, T)
+        texts = [self._decode(row) for row in tokens] if max_new_tokens else [""] * len(chats)
+        # Cloned outside inference mode: callers store it and feed it to the head under autograd.
+        return texts, pooled.to(device="cpu", dtype=torch.float32).clone()
+
+    def _encode(self, chats: list[prompts.ChatPrompt]) -> dict[str, torch.Tensor]:
+        texts = [
+            self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+            for messages, _ in chats
+        ]
+        images = [[self._image(array) for array in arrays] for _, arrays in chats]
+        # The chat template already holds the BOS/special tokens (Gemma's tokenizer would add a second BOS).
+        batch = self.processor(
+            text=texts, images=images, padding=True, add_special_tokens=False, return_tensors="pt"
+        )
+        device, dtype = self.model.device, self.model.dtype
+        return {k: v.to(device, dtype) if v.is_floating_point() else v.to(device) for k, v in batch.items()}
+
+    def _image(self, array: np.ndarray) -> Image.Image:
+        array = np.asarray(array)
+        if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
+            raise ValueError(
+                f"observation['head_rgb'] must be a uint8 H×W×3 array, got {array.dtype} {array.shape} "
+                f"(the hf backbone sees pixels: render the env, e.g. env.render=true)"
+            )
+        return Image.fromarray(array).resize((self.image_size, self.image_size), Image.Resampling.BILINEAR)
+
+    def _generation_config(self, max_new_tokens: int, *, prefill: bool = False) -> GenerationConfig:
+        # Pure greedy: neutral sampling knobs (so the hub's temperature / top_p / repetition_penalty do not apply).
+        return GenerationConfig(
+            max_new_tokens=max_new_tokens,
+            do_sample=False,
+            num_beams=1,
+            temperature=1.0,
+            top_p=1.0,
+            top_k=50,
+            repetition_penalty=1.0,
+            eos_token_id=self._eos_ids,
+            pad_token_id=self._pad_id,
+            # transformers 5 keeps only the selected layers (a list: layer 0 must not read as False).
+            output_hidden_states=[self.embedding_layer] if prefill else False,
+            return_dict_in_generate=prefill,
+        )
+
+    def _pool(
+        self, hidden: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """Pool ``(B, L, D)`` hidden states over each row's span: first real token .. last current-image token."""
+        positions = torch.arange(input_ids.shape[1], device=input_ids.device)  # (L,)
+        is_image = input_ids == self.image_token_id  # (B, L)
+        if not is_image.any(dim=1).all():
+            raise RuntimeError(
+                f"a prompt holds no image token (id {self.image_token_id}); the processor dropped it"
+            )
+        first_image = is_image.int().argmax(dim=1, keepdim=True)  # (B, 1)
+        # The current image's run ends where the first non-image token after its start is.
+        after = (positions >= first_image) & ~is_image
+        end = torch.where(after.any(dim=1), after.int().argmax(dim=1) - 1, input_ids.shape[1] - 1)  # (B,)
+        if self.pooling == "last":
+            return hidden[torch.arange(hidden.shape[0], device=hidden.device), end]
+        span = (attention_mask.bool() & (positions <= end[:, None])).unsqueeze(-1)  # (B, L, 1)
+        return (hidden.float() * span).sum(dim=1) / span.sum(dim=1)  # summed in float32, not bf16
+
+    def _ended(self, tokens: torch.Tensor) -> torch.Tensor:
+        return torch.isin(tokens, torch.tensor(self._eos_ids, device=tokens.device)).any(dim=1)
+
+    def _decode(self, row: torch.Tensor) -> str:
+        ends = torch.isin(row, torch.tensor(self._eos_ids, device=row.device)).nonzero()
+        row = row[: int(ends[0])] if len(ends) else row
+        return self.processor.tokenizer.decode(row, skip_special_tokens=True)
+
+
+def _load_config(model: str, trust_remote_code: bool):
+    try:
+        return AutoConfig.from_pretrained(model, trust_remote_code=trust_remote_code)
+    except (OSError, ValueError) as err:  # ValueError: a directory whose config.json is missing or unknown
+        if Path(model).is_dir():
+            raise OSError(
+                f"backbone.model={model!r} is a directory but holds no config.json that transformers can load: {err}"
+            ) from err
+        if model.startswith(("/", ".", "~")) or model.count("/") > 1:  # a path, not an "org/name" hub id
+            raise OSError(
+                f"backbone.model={model!r}: no such directory. Set backbone.model to the directory holding the "
+                f"checkpoint's config.json (a `save_pretrained` or `hf download --local-dir` directory), or to a "
+                f"hub id such as 'Qwen/Qwen2.5-VL-7B-Instruct'."
+            ) from err
+        if isinstance(err, ValueError):  # fetched, but this transformers does not know the model type
+            raise
+        raise OSError(
+            f"backbone.model={model!r} is not a local directory and could not be downloaded from the Hugging Face "
+            f"Hub ({str(err).splitlines()[0]}). To run offline, download it where there is network "
+            f"(`hf download {model} --local-dir /path/to/model`), copy the directory here and set "
+            f"backbone.model=/path/to/model (the directory holding config.json); or point HF_HOME at a cache that "
+            f"already holds it and set HF_HUB_OFFLINE=1."
+        ) from err
+
+
+def _check_image_text_to_text(model: str, config, trust_remote_code: bool) -> None:
+    if config.model_type in MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES:
+        return
+    if trust_remote_code and "AutoModelForImageTextToText" in (getattr(config, "auto_map", None) or {}):
+        return
+    supported = ", ".join(sorted(set(MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES.values())))
+    architectures = ", ".join(config.architectures or []) or "no architectures listed"
+    raise ValueError(
+        f"backbone.model={model!r} is a {config.model_type!r} model ({architectures}), which "
+        f"AutoModelForImageTextToText cannot load: the agent must take images and text and generate text. "
+        f"The paper's backbones are Qwen2_5_VLForConditionalGeneration and Gemma3ForConditionalGeneration; "
+        f"all supported classes: {supported}"
+    )

@@ -1,0 +1,272 @@
+"""Prompts for a frozen MLLM agent, in EmbodiedBench's shape with the paper's changes.
+
+EmbodiedBench's ``VLMPlanner`` (notes/embodiedbench.md §5) sends one user turn per planner call: a system prompt
+(who the robot is, what each skill does and when it is valid, the numbered action list ``action id i: <name>``,
+guidelines), the instruction, the action history (``Step i, action id k, <name>, env feedback: ...``) and a request
+for its JSON (``visual_state_description``, ``reasoning_and_reflection``, ``language_plan``, ``executable_plan``).
+Local models get no JSON-schema decoding, so the format description EmbodiedBench appends for such models is
+always included here (its issue #7: Qwen2.5-VL returns empty plans without it).
+
+What MemCtrl changes (paper, section "MLLM Prompts & Decoder Modifications"):
+
+* the "Important Rules" block (:data:`IMPORTANT_RULES`, verbatim);
+* the history is the memory: only the steps the gate kept, each with what the agent saw there (its description),
+  the action and the env feedback; optionally the images of the last ``k`` kept observations.
+
+Layout of the user turn, and why: ``[header text, current image, body text, (context images, closing text)]``.
+The header holds the instruction and the current observation's description and comes *before* everything that
+changes with the episode or the memory (action list, memory). With causal attention the prompt's hidden states
+up to the end of the current image therefore depend on ``(O_c, I)`` only, so the embedding the memory head reads
+(pooled over that span, see ``memctrl.backbones.hf``) is the same whether it comes from the acting prompt or
+from :func:`embed_messages`, and the image's special tokens make that span tokenize identically in both.
+
+Every function here is pure: messages use ``{"type": "image"}`` placeholders and the images (uint8 ``H×W×3``
+arrays, in placeholder order) are returned next to them for the processor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from memctrl.memory import MemoryEntry
+
+# A chat (list of messages with image placeholders) and its images, in placeholder order.
+ChatPrompt = tuple[list[dict[str, Any]], list[np.ndarray]]
+
+ROLE = (
+    "## You are a robot operating in a home. Given a task, you must accomplish the task using a defined set of "
+    "actions to achieve the desired outcome."
+)
+
+# The paper's addition to EmbodiedBench's prompt, verbatim.
+IMPORTANT_RULES = (
+    "**Important Rules**:\n"
+    "The action_id must be picked from the available ids provided above.\n"
+    "Make sure the action_id matches the corresponding action_name.\n"
+    "A valid path is guaranteed to exist. If the image does not contain the required object for completing the "
+    "task, you may have to navigate there."
+)
+
+# Skill descriptions keyed by the action-name prefixes they describe. Only the skills whose prefix starts at least
+# one of the episode's action names are shown, so one table serves BabyAI-EB and EmbodiedBench's action sets.
+SKILLS: dict[tuple[str, ...], str] = {
+    (
+        "navigate to",
+    ): "Navigate to: go next to the named object or place. Only valid if it is in the scene; in some "
+    "worlds you must also know where it is: it is in your current view or in an observation you remember.",
+    ("find",): "Find: go to the named object or receptacle. Valid so long as it is present in the scene.",
+    (
+        "pick up",
+    ): "Pick up: pick up the named object. Only valid if you are next to it, your hands are empty, and it "
+    "is not inside a closed receptacle.",
+    (
+        "put down",
+    ): "Put down: put the object in hand down next to you or into the receptacle you are at. Only valid "
+    "while holding an object.",
+    (
+        "place at",
+    ): "Place: place the object in hand on the named receptacle. Only valid if you are next to the "
+    "receptacle and holding an object.",
+    ("drop",): "Drop: let go of the object in hand, without a guaranteed place for it.",
+    (
+        "open",
+    ): "Open: open the named door or receptacle. Only valid if it is closed and you are next to it; a locked "
+    "door opens only while you carry a key of its colour.",
+    ("close",): "Close: close the named door or receptacle. Only valid if it is open and you are next to it.",
+    (
+        "go through",
+    ): "Go through: walk through the named door into the next room. Only valid if the door is open and "
+    "you are next to it.",
+    (
+        "turn left",
+        "turn right",
+    ): "Turn left / Turn right: turn in place by 90 degrees to look in another direction.",
+    (
+        "turn on",
+        "turn off",
+    ): "Turn on / Turn off: switch the named object on or off. Only valid if you are next to it.",
+    ("slice",): "Slice: slice the named object. Only valid if it is sliceable and you are next to it.",
+}
+
+GUIDELINES = (
+    "## Guidelines\n"
+    "1. **Output Plan**: Do not output an empty plan. A plan has at most 20 actions.\n"
+    "2. **Visibility**: An object you cannot see may have to be found first: go where you saw it, or explore.\n"
+    "3. **Action Validity**: The action name and its action id must match. Avoid actions that break the validity "
+    "rules above.\n"
+    "4. **No Repeated Sequences**: Do not repeat an action or a sequence of actions that did not lead to success; "
+    "change the plan instead.\n"
+    "5. **Reflection on Memory and Feedback**: Use your memory and the environment's feedback to improve the plan. "
+    "If the last action was invalid, reason about why (a broken rule, a missing earlier action) and adjust."
+)
+
+# EmbodiedBench's JSON description for models without schema-constrained decoding (planner_utils.template).
+JSON_FORMAT = (
+    "The output json format should be {'visual_state_description': str, 'reasoning_and_reflection': str, "
+    "'language_plan': str, 'executable_plan': List[{'action_id': int, 'action_name': str}, ...]}\n"
+    "The fields in the above JSON serve these purposes:\n"
+    "1. visual_state_description describes the current state seen in the image,\n"
+    "2. reasoning_and_reflection summarizes your memory and the environment's feedback, and reasons about why the "
+    "last action or plan failed and did not finish the task,\n"
+    "3. language_plan lists the actions that achieve the instruction, each starting with its step number and "
+    "action name,\n"
+    "4. executable_plan is the list of actions that achieve the instruction, each with its action id and name,\n"
+    "5. keep your plan efficient and concise.\n"
+    "!!! Do not output anything other than the above JSON, and do not wrap it in ```json and ```!!!"
+)
+
+
+def format_action_list(action_names: Sequence[str]) -> str:
+    """EmbodiedBench's numbered action list: ``"\\naction id 0: <name>, \\naction id 1: <name>"``."""
+    return ", ".join(f"\naction id {i}: {name}" for i, name in enumerate(action_names))
+
+
+def describe_skills(action_names: Sequence[str]) -> str:
+    """The "Action Descriptions and Validity Rules" block for the skills that occur in ``action_names``."""
+    lines = [
+        f"• {text}"
+        for prefixes, text in SKILLS.items()
+        if any(name.startswith(prefixes) for name in action_names)
+    ]
+    lines.append("• An action that is not valid now fails, and the environment's feedback says why.")
+    return "## Action Descriptions and Validity Rules\n" + "\n".join(lines)
+
+
+def render_context(context: Sequence[MemoryEntry]) -> str:
+    """The kept steps, oldest first: what the agent saw at each, the action it took and the env's feedback.
+
+    Each entry renders as ``Step {step}, observation: {description}`` (when the observation has a description)
+    followed by ``Step {step}, action: {action}, env feedback: {feedback}``.
+    """
+    lines = []
+    for entry in context:
+        description = entry.observation.get("description")
+        if description:
+            lines.append(f"Step {entry.step}, observation: {description}")
+        lines.append(f"Step {entry.step}, action: {entry.action}, env feedback: {entry.feedback}")
+    return "\n".join(lines)
+
+
+def observation_header(observation: dict[str, Any], instruction: str) -> str:
+    """The text before the current image: the instruction and the current observation's description."""
+    text = f"## Human instruction: {instruction.rstrip('.')}."
+    description = observation.get("description")
+    if description:
+        text += f"\n## Current observation: {description}"
+    return text + "\n## Current view:"
+
+
+def system_prompt(action_names: Sequence[str]) -> str:
+    """EmbodiedBench's system prompt shape for ``action_names``, with the paper's Important Rules."""
+    return "\n\n".join(
+        [
+            ROLE,
+            describe_skills(action_names),
+            f"## The available action id (0 ~ {len(action_names) - 1}) and action names are: "
+            f"{format_action_list(action_names)}.",
+            GUIDELINES,
+            IMPORTANT_RULES,
+        ]
+    )
+
+
+def action_messages(
+    observation: dict[str, Any],
+    instruction: str,
+    context: Sequence[MemoryEntry],
+    action_names: Sequence[str],
+    *,
+    context_images: int = 0,
+) -> ChatPrompt:
+    """The acting prompt ``M_a(O_c, I, c)`` as one user turn, and its images.
+
+    Args:
+        observation: the current observation ``O_c`` (``head_rgb`` uint8 ``H×W×3``; ``description`` if any).
+        instruction: the episode's instruction ``I``.
+        context: the memory entries handed to the agent (``MemoryBank.context()``), oldest first.
+        action_names: this episode's action names; their positions are the action ids.
+
+    Keyword Args:
+        context_images: also show the images of the last ``k`` kept observations (EmbodiedBench's
+            ``multistep``); 0 shows none.
+
+    Returns:
+        ``(messages, images)``: images are ``[O_c's image, then the context images oldest first]``.
+    """
+    if not action_names:
+        raise ValueError("action_names is empty; the agent needs at least one action to choose from")
+    if context_images < 0:
+        raise ValueError(f"context_images must be >= 0, got {context_images}")
+    instruction = instruction.rstrip(".")
+    last = len(action_names) - 1
+    body = system_prompt(action_names) + f"\n\n## Now the human instruction is: {instruction}."
+    if context:
+        body += "\n\n## Your memory (the steps you chose to remember, oldest first):\n" + render_context(
+            context
+        )
+        closing = (
+            f"Considering your memory and the current image state, to achieve the human instruction: "
+            f"'{instruction}', you are supposed to output in json. You need to describe current visual state from "
+            f"the image, summarize your memory and environment feedback and reason why the last action or plan "
+            f"failed and did not finish the task, output your new plan to achieve the goal from current state. At "
+            f"the end, output the executable plan with action ids (0 ~ {last}) from the available actions."
+        )
+    else:
+        closing = (
+            f"You are supposed to output in json. You need to describe current visual state from the image, "
+            f"output your reasoning steps and plan. At the end, output the action id (0 ~ {last}) from the "
+            f"available actions to execute."
+        )
+    closing += "\n\n" + JSON_FORMAT
+    shown = list(context[-context_images:]) if context_images and context else []
+    content: list[dict[str, Any]] = [
+        {"type": "text", "text": observation_header(observation, instruction)},
+        {"type": "image"},
+    ]
+    if shown:
+        # Chat templates join adjacent items with no separator, so each text item carries its own newlines.
+        text = body + "\n\n## Images of your last remembered observations:"
+        for entry in shown:
+            content += [{"type": "text", "text": f"{text}\nStep {entry.step}:"}, {"type": "image"}]
+            text = ""
+        content.append({"type": "text", "text": "\n" + closing})
+    else:
+        content.append({"type": "text", "text": body + "\n\n" + closing})
+    images = [observation["head_rgb"]] + [entry.observation["head_rgb"] for entry in shown]
+    return [{"role": "user", "content": content}], images
+
+
+def embed_messages(observation: dict[str, Any], instruction: str) -> ChatPrompt:
+    """The prefix of :func:`action_messages` that the embedding is pooled over: header and current image."""
+    content = [{"type": "text", "text": observation_header(observation, instruction)}, {"type": "image"}]
+    return [{"role": "user", "content": content}], [observation["head_rgb"]]
+
+
+def keep_messages(
+    observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
+) -> ChatPrompt:
+    """The μ_Simple question: should the current observation be stored in memory? (answer: yes or no).
+
+    The paper's simple baseline queries the MLLM itself for ``b`` instead of training a head. The prompt starts
+    with the same header and image as :func:`action_messages`.
+    """
+    body = (
+        f"{ROLE}\n\nYou keep a memory of past observations. Only the observations you store are shown to you at "
+        f"later steps, and your memory holds only a few, so store an observation only if it will help you carry "
+        f"out the instruction later (for example, it shows an object or a door you will need)."
+    )
+    if context:
+        body += "\n\n## Your memory (oldest first):\n" + render_context(context)
+    body += (
+        f"\n\nThe human instruction is: {instruction.rstrip('.')}. Should the current observation be stored in "
+        f"your memory? Answer with one word: yes or no."
+    )
+    content = [
+        {"type": "text", "text": observation_header(observation, instruction)},
+        {"type": "image"},
+        {"type": "text", "text": body},
+    ]
+    return [{"role": "user", "content": content}], [observation["head_rgb"]]
