@@ -54,6 +54,8 @@ def validate_config(cfg: DictConfig) -> None:
             raise ValueError(f"a horizon must be a positive int or null (unlimited), got {h!r}")
     if cfg.backbone.kind == "hf" and not cfg.backbone.model:
         raise ValueError("backbone.kind=hf needs backbone.model=<hub id or local directory>")
+    if cfg.backbone.kind == "hf" and cfg.env.kind == "babyai_eb" and not cfg.env.render:
+        raise ValueError("backbone.kind=hf reads images: set env.render=true (BabyAI-EB renders head_rgb only then)")
     for key in ("expert.p_random", "backbone.p_random_action", "backbone.p_hallucinate", "backbone.p_distract"):
         value = OmegaConf.select(cfg, key)
         if not 0.0 <= value <= 1.0:

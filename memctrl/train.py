@@ -279,7 +279,11 @@ def evaluate_methods(cfg: DictConfig, *, backbone: Any = None, logger: Any = Non
         methods += [m for m in ("head_hindsight", "random_hindsight") if m not in methods]
     results = {"methods": _evaluate(cfg, backbone, methods, output_dir)}
     sweep = {}
-    for horizon in cfg.eval.horizons:
+    # The sweep's columns: the training horizon (already evaluated above) among the swept ones, in order.
+    horizons = list(cfg.eval.horizons)
+    if horizons and cfg.memory.horizon not in horizons:
+        horizons = sorted(horizons + [cfg.memory.horizon], key=lambda h: float("inf") if h is None else h)
+    for horizon in horizons:
         swept = OmegaConf.merge(cfg, {"memory": {"horizon": horizon}})
         sweep["unlimited" if horizon is None else str(horizon)] = _evaluate(swept, backbone, methods, output_dir)
     if sweep:

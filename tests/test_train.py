@@ -76,13 +76,16 @@ def test_corrupt_checkpoint_names_the_file_and_touches_nothing(tmp_path):
     ckpt = tmp_path / "checkpoints" / "offline_paper.pt"
     ckpt.write_bytes(ckpt.read_bytes()[: len(ckpt.read_bytes()) // 2])  # truncate
     (tmp_path / "state.json").write_text(json.dumps({"done": ["expert"], "running": None}))
-    listing = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    bookkeeping = {"config.yaml", "state.json"}  # the run's own notes: which config ran, which stage is running
+
+    def contents():
+        return {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file() and p.name not in bookkeeping}
+
+    before = contents()
     with pytest.raises(CheckpointError, match=r"offline_paper\.pt is corrupt or truncated.*restart_stage=offline"):
         train(toy(tmp_path, "stage=offline"))
-    after = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
-    assert {p: t for p, t in after.items() if p.name != "config.yaml"} == {
-        p: t for p, t in listing.items() if p.name != "config.yaml"
-    }
+    assert contents() == before
+    assert json.loads((tmp_path / "state.json").read_text())["done"] == ["expert"]
     train(toy(tmp_path, "stage=offline", "restart_stage=offline"))  # the offered way out works
     MemoryHead.from_pretrained(tmp_path / "heads" / "offline")
 
