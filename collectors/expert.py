@@ -214,7 +214,11 @@ def collect_expert_episodes(
     embeddings: list[torch.Tensor] = []
     successes = 0
     for e in tqdm(range(num_episodes), desc="expert", disable=not progress, leave=False):
-        index = e % env.number_of_episodes if episodes == "sequential" else int(rng.integers(env.number_of_episodes))
+        index = (
+            e % env.number_of_episodes
+            if episodes == "sequential"
+            else int(rng.integers(env.number_of_episodes))
+        )
         observation = env.reset(episode_index=index)
         expert.reset(env)
         instruction = env.episode_language_instruction
@@ -273,5 +277,9 @@ def collect_expert_episodes(
         subset_id=column("subset_id", torch.int64),
         batch_size=[n],
     )
-    stats = {"episodes": float(num_episodes), "success": successes / max(1, num_episodes), "samples": float(n)}
+    stats = {
+        "episodes": float(num_episodes),
+        "success": successes / max(1, num_episodes),
+        "samples": float(n),
+    }
     return data, rows, stats

@@ -68,14 +68,20 @@ def make_online_collector(
     """
     if backend not in BACKENDS:
         raise ValueError(f"collector.backend must be one of {BACKENDS}, got {backend!r}")
-    common = {"trajs_per_batch": episodes_per_batch, "traj_format": "cat", "auto_register_policy_transforms": False}
+    common = {
+        "trajs_per_batch": episodes_per_batch,
+        "traj_format": "cat",
+        "auto_register_policy_transforms": False,
+    }
     # An upper bound on the steps of a batch; trajs_per_batch decides when it is yielded.
     frames = episodes_per_batch * MAX_EPISODE_STEPS
     if backend == "local" and num_workers <= 1:
         return Collector(env if not isinstance(env, MemoryEnvFactory) else env(seed), policy,
                          frames_per_batch=frames, **common)  # fmt: skip
     if not isinstance(env, MemoryEnvFactory):
-        raise TypeError("several workers need a MemoryEnvFactory (each builds its own env and agent), got an env")
+        raise TypeError(
+            "several workers need a MemoryEnvFactory (each builds its own env and agent), got an env"
+        )
     if backend == "ray":
         from torchrl.collectors.distributed import RayCollector
 

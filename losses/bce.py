@@ -80,7 +80,9 @@ class MemoryBCELoss(LossModule):
         weight = torch.ones_like(label)
         if self.class_weight == "balanced":
             positives = label.sum().clamp(1.0, label.numel() - 1.0)
-            weight = torch.where(label > 0.5, 0.5 / positives, 0.5 / (label.numel() - positives)) * label.numel()
+            weight = (
+                torch.where(label > 0.5, 0.5 / positives, 0.5 / (label.numel() - positives)) * label.numel()
+            )
         dist = self.actor_network.get_dist(tensordict)
         logits = dist.logits  # (..., 1)
         bce = binary_cross_entropy_with_logits(logits, label, reduction="none")

@@ -91,7 +91,12 @@ def _play(
                     index = int(td["episode_index"][k].item())
                     if index < num_episodes and index not in done_episodes:
                         done_episodes[index] = EpisodeRecord(
-                            subset, index, bool(nxt["task_success"][k].item() > 0.5), steps[k], kept[k], invalid[k]
+                            subset,
+                            index,
+                            bool(nxt["task_success"][k].item() > 0.5),
+                            steps[k],
+                            kept[k],
+                            invalid[k],
                         )
                         bar.update(1)
                         if results_dir is not None:

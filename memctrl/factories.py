@@ -55,8 +55,15 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.backbone.kind == "hf" and not cfg.backbone.model:
         raise ValueError("backbone.kind=hf needs backbone.model=<hub id or local directory>")
     if cfg.backbone.kind == "hf" and cfg.env.kind == "babyai_eb" and not cfg.env.render:
-        raise ValueError("backbone.kind=hf reads images: set env.render=true (BabyAI-EB renders head_rgb only then)")
-    for key in ("expert.p_random", "backbone.p_random_action", "backbone.p_hallucinate", "backbone.p_distract"):
+        raise ValueError(
+            "backbone.kind=hf reads images: set env.render=true (BabyAI-EB renders head_rgb only then)"
+        )
+    for key in (
+        "expert.p_random",
+        "backbone.p_random_action",
+        "backbone.p_hallucinate",
+        "backbone.p_distract",
+    ):
         value = OmegaConf.select(cfg, key)
         if not 0.0 <= value <= 1.0:
             raise ValueError(f"{key} must lie in [0, 1], got {value}")
@@ -73,7 +80,11 @@ def make_logger(cfg: DictConfig, output_dir: Path) -> Any:
             cfg.logger.backend,
             logger_name=str(output_dir / "logs"),
             experiment_name="memctrl",
-            wandb_kwargs={"project": cfg.logger.project, "save_dir": str(output_dir / "logs"), "offline": True},
+            wandb_kwargs={
+                "project": cfg.logger.project,
+                "save_dir": str(output_dir / "logs"),
+                "offline": True,
+            },
         )
     except ImportError as err:
         raise ImportError(
@@ -95,3 +106,20 @@ def make_expert(cfg: DictConfig, output_dir: Path, *, seed: int) -> Any:
 
     return FallibleExpert(make_base_expert(cfg.expert, output_dir=output_dir), p_random=cfg.expert.p_random,
                           seed=seed)  # fmt: skip
+
+
+def make_method_gate(
+    cfg: DictConfig, method: str, *, embedding_dim: int, keep_rate: float | None = None
+) -> Any:
+    """The policy that evaluation method ``method`` (one of ``METHODS``) runs: a saved head from
+    ``<output_dir>/heads``, ``random`` at ``keep_rate`` (the copied head's keep rate), or a baseline gate."""
+    from memctrl.gates import make_gate
+    from memctrl.heads import MemoryHead
+
+    if method in HEADS:
+        head = MemoryHead.from_pretrained(Path(cfg.output_dir) / "heads" / HEADS[method])
+        head.check_backbone(embedding_dim)
+        return make_gate("head", head=head)
+    if method.startswith("random_"):
+        return make_gate("random", keep_rate=keep_rate, seed=cfg.seed)
+    return make_gate(method, novelty_threshold=cfg.eval.novelty_threshold)

@@ -68,7 +68,9 @@ def make_gate(
     if name == "simple":
         return TensorDictModule(_Copy(), in_keys=["agent_keep"], out_keys=["action"])
     if name == "novelty":
-        return TensorDictModule(_Threshold(novelty_threshold), in_keys=["max_similarity"], out_keys=["action"])
+        return TensorDictModule(
+            _Threshold(novelty_threshold), in_keys=["max_similarity"], out_keys=["action"]
+        )
     if name == "random":
         if keep_rate is None or not 0.0 <= keep_rate <= 1.0:
             raise ValueError(f"the random gate needs keep_rate in [0, 1], got {keep_rate!r}")

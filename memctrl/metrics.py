@@ -44,7 +44,9 @@ def summarize(records: Sequence[EpisodeRecord], subsets: Sequence[str]) -> dict:
     memory efficiency, invalid actions per episode, weighted score and the episode count."""
     missing = [s for s in subsets if not any(r.subset == s for r in records)]
     if missing:
-        raise ValueError(f"no evaluated episodes for subsets {missing}; evaluated: {sorted({r.subset for r in records})}")
+        raise ValueError(
+            f"no evaluated episodes for subsets {missing}; evaluated: {sorted({r.subset for r in records})}"
+        )
     success, interval = {}, {}
     for subset in subsets:
         rows = [r for r in records if r.subset == subset]

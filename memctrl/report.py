@@ -28,7 +28,10 @@ def sweep_table(sweep: dict[str, dict[str, dict]]) -> str:
     """Markdown: average success (%) of every method at every horizon."""
     horizons = list(sweep)
     methods = list(next(iter(sweep.values())))
-    lines = ["| Method | " + " | ".join(f"h={h}" for h in horizons) + " |", "|" + "---|" * (len(horizons) + 1)]
+    lines = [
+        "| Method | " + " | ".join(f"h={h}" for h in horizons) + " |",
+        "|" + "---|" * (len(horizons) + 1),
+    ]
     for method in methods:
         cells = [f"{100 * sweep[h][method]['success']['avg']:.1f}" for h in horizons]
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
@@ -45,7 +48,9 @@ def plot_sweep(sweep: dict[str, dict[str, dict]], path: Path) -> Path:
     horizons = list(sweep)
     fig, ax = plt.subplots(figsize=(6, 4))
     for method in next(iter(sweep.values())):
-        ax.plot(horizons, [100 * sweep[h][method]["success"]["avg"] for h in horizons], marker="o", label=method)
+        ax.plot(
+            horizons, [100 * sweep[h][method]["success"]["avg"] for h in horizons], marker="o", label=method
+        )
     ax.set_xlabel("context horizon h (entries)")
     ax.set_ylabel("average success (%)")
     ax.set_title("Success against horizon (BabyAI-EB eval)")

@@ -44,8 +44,7 @@ from memctrl.checkpoint import RunState, atomic_write_text, load_checkpoint, sav
 from memctrl.envs.factory import make_embodied_env
 from memctrl.envs.memory_env import MemoryControlEnv
 from memctrl.evaluate import evaluate_gate
-from memctrl.factories import HEADS, log_metrics, make_expert, make_logger, validate_config
-from memctrl.gates import make_gate
+from memctrl.factories import log_metrics, make_expert, make_logger, make_method_gate, validate_config
 from memctrl.heads import MemoryHead, make_memory_actor
 from memctrl.metrics import summarize
 from memctrl.report import write_results
@@ -136,7 +135,9 @@ def run_expert(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
     stats = {s: {"episodes": sum(c["episodes"] for c in cs),
                  "success": sum(c["success"] * c["episodes"] for c in cs) / sum(c["episodes"] for c in cs)}
              for s, cs in per_subset.items()}  # fmt: skip
-    labels = {rule: float(buffer.storage[: len(buffer)][f"label_{rule}"].mean()) for rule in ("paper", "hindsight")}
+    labels = {
+        rule: float(buffer.storage[: len(buffer)][f"label_{rule}"].mean()) for rule in ("paper", "hindsight")
+    }
     summary = {"subsets": stats, "samples": len(buffer), "positive_fraction": labels}
     atomic_write_text(directory / "stats.json", json.dumps(summary, indent=2))
     log_metrics(logger, {"rollout/expert_success": sum(s["success"] for s in stats.values()) / len(stats),
@@ -266,7 +267,11 @@ def _resume(path: Path, stage: str, head: MemoryHead, optimizer: torch.optim.Opt
 
 def _check_finite(loss: torch.Tensor, stage: str, step: int, checkpoint: Path) -> None:
     if not torch.isfinite(loss):
-        kept = f"the last good checkpoint is {checkpoint}" if checkpoint.is_file() else "no checkpoint was written yet"
+        kept = (
+            f"the last good checkpoint is {checkpoint}"
+            if checkpoint.is_file()
+            else "no checkpoint was written yet"
+        )
         raise FloatingPointError(f"non-finite loss ({loss.item()}) in stage {stage} at step {step}; {kept}")
 
 
@@ -285,7 +290,9 @@ def evaluate_methods(cfg: DictConfig, *, backbone: Any = None, logger: Any = Non
         horizons = sorted(horizons + [cfg.memory.horizon], key=lambda h: float("inf") if h is None else h)
     for horizon in horizons:
         swept = OmegaConf.merge(cfg, {"memory": {"horizon": horizon}})
-        sweep["unlimited" if horizon is None else str(horizon)] = _evaluate(swept, backbone, methods, output_dir)
+        sweep["unlimited" if horizon is None else str(horizon)] = _evaluate(
+            swept, backbone, methods, output_dir
+        )
     if sweep:
         results["sweep"] = sweep
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
@@ -300,13 +307,15 @@ def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Pa
     """Every method at ``cfg.memory.horizon``; each method's summary is saved as it finishes (resumable)."""
     tag = "unlimited" if cfg.memory.horizon is None else f"h{cfg.memory.horizon}"
     out: dict[str, dict] = {}
-    for method in sorted(methods, key=lambda m: m.startswith("random_")):  # random_* copies a head's keep rate
+    for method in sorted(
+        methods, key=lambda m: m.startswith("random_")
+    ):  # random_* copies a head's keep rate
         path = output_dir / "eval" / tag / f"{method}.json"
         if path.is_file():
             out[method] = json.loads(path.read_text())
             continue
         records = evaluate_gate(
-            cfg, _gate(cfg, method, out, backbone, output_dir), backbone, subsets=cfg.subsets,
+            cfg, _gate(cfg, method, out, backbone), backbone, subsets=cfg.subsets,
             num_episodes=cfg.eval.episodes, ask_agent_keep=method == "simple", desc=method,
             results_dir=path.parent / method,
         )  # fmt: skip
@@ -315,17 +324,14 @@ def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Pa
     return {m: out[m] for m in methods}
 
 
-def _gate(cfg: DictConfig, method: str, done: dict[str, dict], backbone: Any, output_dir: Path) -> Any:
-    if method.startswith("head_"):
-        head = MemoryHead.from_pretrained(output_dir / "heads" / HEADS[method])
-        head.check_backbone(backbone.embedding_dim)
-        return make_gate("head", head=head)
+def _gate(cfg: DictConfig, method: str, done: dict[str, dict], backbone: Any) -> Any:
+    keep_rate = None
     if method.startswith("random_"):
         source = "head_" + method.removeprefix("random_")
         if source not in done:
             raise ValueError(f"eval.methods has {method!r} but not {source!r}, whose keep rate it copies")
-        return make_gate("random", keep_rate=done[source]["kept_fraction"], seed=cfg.seed)
-    return make_gate(method, novelty_threshold=cfg.eval.novelty_threshold)
+        keep_rate = done[source]["kept_fraction"]
+    return make_method_gate(cfg, method, embedding_dim=backbone.embedding_dim, keep_rate=keep_rate)
 
 
 @hydra.main(config_path="../configs", config_name="default", version_base="1.3")

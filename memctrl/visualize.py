@@ -40,9 +40,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from memctrl.backbones import make_backbone
 from memctrl.envs.factory import make_embodied_env
 from memctrl.envs.memory_env import MemoryControlEnv
-from memctrl.factories import METHODS
-from memctrl.gates import make_gate
-from memctrl.heads import MemoryHead
+from memctrl.factories import METHODS, make_method_gate
 from memctrl.report import plot_sweep
 
 DPI = 100  # px per inch: every size below is in pixels
@@ -230,16 +228,10 @@ class _RecordingEnv:
 def _gate_policy(cfg: DictConfig, gate: str, *, embedding_dim: int, results: dict[str, Any]) -> Any:
     """The policy for method ``gate`` as ``memctrl.train`` evaluates it; ``random_<x>`` keeps at ``head_<x>``'s
     kept fraction in ``results`` (``results.json``) when it is there, else at 0.5."""
-    from memctrl.factories import HEADS
-
-    if gate in HEADS:
-        head = MemoryHead.from_pretrained(Path(cfg.output_dir) / "heads" / HEADS[gate])
-        head.check_backbone(embedding_dim)
-        return make_gate("head", head=head)
-    if gate.startswith("random_"):
-        source = results.get("methods", {}).get("head_" + gate.removeprefix("random_"), {})
-        return make_gate("random", keep_rate=source.get("kept_fraction", 0.5), seed=cfg.seed)
-    return make_gate(gate, novelty_threshold=cfg.eval.novelty_threshold)
+    source = results.get("methods", {}).get("head_" + gate.removeprefix("random_"), {})
+    return make_method_gate(
+        cfg, gate, embedding_dim=embedding_dim, keep_rate=source.get("kept_fraction", 0.5)
+    )
 
 
 def play_episode(

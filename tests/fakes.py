@@ -58,8 +58,12 @@ class EchoBackbone:
 
     def act_and_embed(self, observations, instructions, contexts, action_names):
         self.calls += 1
-        responses = [self.act(*x) for x in zip(observations, instructions, contexts, action_names, strict=True)]
-        return responses, torch.stack([self.embed(o, i) for o, i in zip(observations, instructions, strict=True)])
+        responses = [
+            self.act(*x) for x in zip(observations, instructions, contexts, action_names, strict=True)
+        ]
+        return responses, torch.stack(
+            [self.embed(o, i) for o, i in zip(observations, instructions, strict=True)]
+        )
 
     def should_keep(self, observation, instruction, context):
         return len(context) == 0

@@ -200,9 +200,7 @@ def test_a_timed_out_request_is_retried_and_persistent_timeouts_raise(server, ex
     server.answer(plan("find a Apple"), delay=1.0).answer(plan("find a Apple"), delay=1.0)
     expert = expert_factory(timeout_s=0.3, max_retries=1)
     expert.reset(StubEnv())
-    with pytest.raises(
-        APIRequestError, match=r"failed 2 times; last error: no answer within timeout_s=0\.3"
-    ):
+    with pytest.raises(APIRequestError, match=r"failed 2 times; last error: no answer within timeout_s=0\.3"):
         expert.act(StubEnv(3))
 
 

@@ -36,8 +36,14 @@ def test_every_recipe_composes_over_the_default(recipe):
     [
         ("stage=pretrain", "stage='pretrain' is not valid; choose one of \\['all', 'expert'"),
         ("backbone.kind=gpt", "backbone.kind='gpt' is not valid; choose one of \\['planner', 'hf'\\]"),
-        ("env.kind=alfred", "env.kind='alfred' is not valid; choose one of \\['babyai_eb', 'eb_alfred', 'eb_habitat'\\]"),
-        ("expert.labels=mixed", "expert.labels='mixed' is not valid; choose one of \\['paper', 'hindsight'\\]"),
+        (
+            "env.kind=alfred",
+            "env.kind='alfred' is not valid; choose one of \\['babyai_eb', 'eb_alfred', 'eb_habitat'\\]",
+        ),
+        (
+            "expert.labels=mixed",
+            "expert.labels='mixed' is not valid; choose one of \\['paper', 'hindsight'\\]",
+        ),
         ("logger.backend=mlflow", "logger.backend='mlflow' is not valid"),
         ("eval.methods=[none,rag]", "eval.methods\\[...\\]='rag' is not valid"),
         ("subsets=[base,visual_appearance]", "subsets\\[...\\]='visual_appearance' is not valid"),

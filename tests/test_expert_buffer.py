@@ -27,14 +27,18 @@ def test_hindsight_labels_mark_first_sightings_of_what_is_needed_and_progress():
         _step(["red ball"], "pick up the red ball", True, progress=True),  # finished a subgoal
         _step([], "turn right", True),
     ]
-    _, hindsight = label_episode(steps, success=True, instruction="if you see a purple box, pick up the red ball")
+    _, hindsight = label_episode(
+        steps, success=True, instruction="if you see a purple box, pick up the red ball"
+    )
     assert hindsight == [1.0, 0.0, 1.0, 1.0, 0.0]
 
 
 def test_fallible_expert_replaces_actions_at_the_configured_rate():
     class Always:
         def reset(self, env): ...
-        def act(self, env): return "turn left"  # noqa: E704
+        def act(self, env):
+            return "turn left"  # noqa: E704
+
         def update(self, info): ...
 
     expert = FallibleExpert(Always(), p_random=0.5, seed=0)
@@ -56,7 +60,9 @@ def _collect(tmp_path, label_key="label_paper", failing=True):
         def update(self, info): ...
 
     env = CountingEnv()
-    data, rows, stats = collect_expert_episodes(env, Oracle(), EchoBackbone(), num_episodes=5, episodes="sequential")
+    data, rows, stats = collect_expert_episodes(
+        env, Oracle(), EchoBackbone(), num_episodes=5, episodes="sequential"
+    )
     buffer = ExpertBuffer(tmp_path / "expert", batch_size=400, label_key=label_key)
     buffer.extend(data, rows)
     return buffer, data, stats

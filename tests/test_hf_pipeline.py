@@ -26,10 +26,14 @@ def test_a_full_episode_of_every_subset_through_memory_control_env(kind):
     env = MemoryControlEnv(envs, backbone, horizon=2, episodes="sequential")
     rollout = env.rollout(31, policy=make_gate("complete"), break_when_any_done=False)
     done = rollout["next", "done"].squeeze(-1)  # (5, T)
-    assert bool(done.any(dim=1).all()), "every subset's episode ended (success, 30 steps or 10 invalid actions)"
+    assert bool(done.any(dim=1).all()), (
+        "every subset's episode ended (success, 30 steps or 10 invalid actions)"
+    )
     first_end = done.float().argmax(dim=1)
     for row, end in enumerate(first_end.tolist()):
-        assert rollout["embedding"][row, : end + 1].abs().sum(-1).gt(0).all()  # a real embedding at every step
+        assert (
+            rollout["embedding"][row, : end + 1].abs().sum(-1).gt(0).all()
+        )  # a real embedding at every step
     assert rollout["embedding"].shape[-1] == backbone.embedding_dim
 
 
@@ -61,7 +65,12 @@ def test_toy_recipe_with_the_hf_backbone_runs_every_stage(tmp_path):
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
         cfg = compose(config_name="toy", overrides=overrides)
     results = train(cfg)
-    assert json.loads((tmp_path / "state.json").read_text())["done"] == ["expert", "offline", "online", "eval"]
+    assert json.loads((tmp_path / "state.json").read_text())["done"] == [
+        "expert",
+        "offline",
+        "online",
+        "eval",
+    ]
     assert set(results["methods"]) == {"none", "complete", "simple", "head_offline", "head_rl", "random_rl",
                                        "novelty"}  # fmt: skip
     width = HFBackbone(str(model)).embedding_dim

@@ -25,7 +25,9 @@ def _grads(module) -> list[torch.Tensor]:
 
 def test_zero_advantage_gives_zero_gradient():
     # Every step has the same return, so A = G - mean(G) = 0 everywhere.
-    loss = MemoryReinforceLoss(make_memory_actor(MemoryHead(6, hidden_dim=8)), gamma=1.0, normalize_advantage=False)
+    loss = MemoryReinforceLoss(
+        make_memory_actor(MemoryHead(6, hidden_dim=8)), gamma=1.0, normalize_advantage=False
+    )
     out = loss(_episodes([[1.0], [1.0], [1.0]]))
     (out["loss_actor"] + out["loss_entropy"]).backward()
     assert all(torch.count_nonzero(g) == 0 for g in _grads(loss))
@@ -71,7 +73,9 @@ def test_bce_reaches_high_accuracy_on_a_separable_set():
 
 def test_balanced_class_weight_equalises_the_classes():
     loss = MemoryBCELoss(make_memory_actor(MemoryHead(6)), reduction="none")
-    td = TensorDict(embedding=torch.randn(4, 6), label=torch.tensor([[1.0], [1.0], [1.0], [0.0]]), batch_size=[4])
+    td = TensorDict(
+        embedding=torch.randn(4, 6), label=torch.tensor([[1.0], [1.0], [1.0], [0.0]]), batch_size=[4]
+    )
     per_sample = loss(td)["loss_bce"]
     head_logits = loss.actor_network.get_dist(td).logits
     bce = torch.nn.functional.binary_cross_entropy_with_logits(head_logits, td["label"], reduction="none")

@@ -23,7 +23,9 @@ def test_paper_reward_is_success_plus_valid_with_weights():
     assert paper_reward(1.0, 1.0) == 2.0
     assert paper_reward(0.0, 1.0) == 1.0
     assert paper_reward(1.0, 0.0, success_weight=2.0, valid_weight=0.5) == 2.0
-    assert paper_reward(0.0, 0.0, valid_offset=1.0) == -1.0 and paper_reward(1.0, 1.0, valid_offset=1.0) == 1.0
+    assert (
+        paper_reward(0.0, 0.0, valid_offset=1.0) == -1.0 and paper_reward(1.0, 1.0, valid_offset=1.0) == 1.0
+    )
 
 
 def test_memory_follows_the_gate_and_the_env_sees_the_context():
@@ -74,7 +76,9 @@ def test_one_batched_agent_call_per_step():
 
 def test_collector_yields_complete_episodes():
     env = _env(batch=3)
-    collector = make_online_collector(env, make_memory_actor(MemoryHead(8, hidden_dim=4)), episodes_per_batch=5)
+    collector = make_online_collector(
+        env, make_memory_actor(MemoryHead(8, hidden_dim=4)), episodes_per_batch=5
+    )
     try:
         batch = next(iter(collector))
     finally:

@@ -56,7 +56,12 @@ def test_act_returns_embodiedbench_json_with_a_valid_action_name(env):
     backbone = PlannerBackbone(p_random_action=0.0, p_hallucinate=0.0)
     text = backbone.act(env.last_observation, env.episode_language_instruction, [], env.language_skill_set)
     response = json.loads(text)
-    assert {"visual_state_description", "reasoning_and_reflection", "language_plan", "executable_plan"} <= set(response)
+    assert {
+        "visual_state_description",
+        "reasoning_and_reflection",
+        "language_plan",
+        "executable_plan",
+    } <= set(response)
     assert decode_plan(text, env.language_skill_set) == [response["executable_plan"][0]["action_name"]]
 
 

@@ -36,7 +36,14 @@ def test_toy_run_writes_every_method_in_the_results_schema(toy_run):
     on_disk = json.loads((out / "results.json").read_text())
     assert set(on_disk["methods"]) == METHODS == set(results["methods"])
     for m in on_disk["methods"].values():
-        assert set(m["success"]) == {"base", "common_sense", "complex_instruction", "spatial", "long_horizon", "avg"}
+        assert set(m["success"]) == {
+            "base",
+            "common_sense",
+            "complex_instruction",
+            "spatial",
+            "long_horizon",
+            "avg",
+        }
         assert all(0.0 <= v <= 1.0 for v in m["success"].values())
         assert all(lo <= hi for lo, hi in m["success_ci95"].values())
         assert m["episodes"] == 5 * 4
@@ -76,13 +83,18 @@ def test_corrupt_checkpoint_names_the_file_and_touches_nothing(tmp_path):
     ckpt = tmp_path / "checkpoints" / "offline_paper.pt"
     ckpt.write_bytes(ckpt.read_bytes()[: len(ckpt.read_bytes()) // 2])  # truncate
     (tmp_path / "state.json").write_text(json.dumps({"done": ["expert"], "running": None}))
-    bookkeeping = {"config.yaml", "state.json"}  # the run's own notes: which config ran, which stage is running
+    bookkeeping = {
+        "config.yaml",
+        "state.json",
+    }  # the run's own notes: which config ran, which stage is running
 
     def contents():
         return {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file() and p.name not in bookkeeping}
 
     before = contents()
-    with pytest.raises(CheckpointError, match=r"offline_paper\.pt is corrupt or truncated.*restart_stage=offline"):
+    with pytest.raises(
+        CheckpointError, match=r"offline_paper\.pt is corrupt or truncated.*restart_stage=offline"
+    ):
         train(toy(tmp_path, "stage=offline"))
     assert contents() == before
     assert json.loads((tmp_path / "state.json").read_text())["done"] == ["expert"]
@@ -103,7 +115,9 @@ def test_non_finite_loss_stops_with_the_step_and_keeps_the_checkpoint(tmp_path, 
         return out * float("nan") if calls["n"] > 12 else out
 
     monkeypatch.setattr(losses.bce, "binary_cross_entropy_with_logits", poisoned)
-    with pytest.raises(FloatingPointError, match=r"stage offline/paper at step 12; the last good checkpoint is"):
+    with pytest.raises(
+        FloatingPointError, match=r"stage offline/paper at step 12; the last good checkpoint is"
+    ):
         train(toy(tmp_path, "stage=offline", "checkpoint.offline_every=5"))
     state = torch.load(tmp_path / "checkpoints" / "offline_paper.pt", weights_only=True)
     assert state["step"] == 10 and all(torch.isfinite(v).all() for v in state["head"].values())
@@ -114,7 +128,11 @@ def test_python_m_memctrl_train_runs_as_a_subprocess(tmp_path):
            "eval.methods=[none,complete,head_offline]", "offline.compare_labels=false", "logger.backend="]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert set(json.loads((tmp_path / "results.json").read_text())["methods"]) == {"none", "complete", "head_offline"}
+    assert set(json.loads((tmp_path / "results.json").read_text())["methods"]) == {
+        "none",
+        "complete",
+        "head_offline",
+    }
 
 
 def test_bad_config_fails_at_start_up_before_writing_anything(tmp_path):

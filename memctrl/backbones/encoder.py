@@ -55,7 +55,9 @@ class ObservationEncoder:
 
     def __init__(self, embedding_dim: int = 320, *, seed: int = 0) -> None:
         if embedding_dim < N_FEATURES:
-            raise ValueError(f"embedding_dim must be >= {N_FEATURES} (the number of features), got {embedding_dim}")
+            raise ValueError(
+                f"embedding_dim must be >= {N_FEATURES} (the number of features), got {embedding_dim}"
+            )
         self.embedding_dim = embedding_dim
         gaussian = np.random.default_rng(seed).standard_normal((embedding_dim, embedding_dim))
         q, _ = np.linalg.qr(gaussian)
@@ -84,8 +86,16 @@ class ObservationEncoder:
             grid = grid.astype(np.float32) / max(1, np.asarray(symbolic)[..., 0].size)
         first = np.array([float(observation.get("env_step", 1) == 0)], dtype=np.float32)
         return np.concatenate(
-            [view, ahead, doors.ravel(), carrying, self._instruction_features(instruction),
-             _hash_bag(observation.get("description", "")), grid, first]
+            [
+                view,
+                ahead,
+                doors.ravel(),
+                carrying,
+                self._instruction_features(instruction),
+                _hash_bag(observation.get("description", "")),
+                grid,
+                first,
+            ]
         )
 
     def _instruction_features(self, instruction: str) -> np.ndarray:

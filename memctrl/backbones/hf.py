@@ -56,7 +56,13 @@ HF_KEYS = (
     "context_images",
     "image_size",
 )
-PLANNER_KEYS = ("embedding_dim", "p_random_action", "p_hallucinate", "p_distract", "seed")  # D comes from the model here
+PLANNER_KEYS = (
+    "embedding_dim",
+    "p_random_action",
+    "p_hallucinate",
+    "p_distract",
+    "seed",
+)  # D comes from the model here
 KEEP_MAX_NEW_TOKENS = 8  # the μ_Simple answer is one word; a chat model may add a period or "Yes, because"
 
 

@@ -70,12 +70,15 @@ class PlannerBackbone:
     ) -> tuple[list[str], torch.Tensor]:
         # No batched forward to share on a CPU rule-based planner: one episode after the other.
         responses = [
-            self.act(o, i, c, a) for o, i, c, a in zip(observations, instructions, contexts, action_names, strict=True)
+            self.act(o, i, c, a)
+            for o, i, c, a in zip(observations, instructions, contexts, action_names, strict=True)
         ]
         embeddings = torch.stack([self.embed(o, i) for o, i in zip(observations, instructions, strict=True)])
         return responses, embeddings  # (B,), (B, D)
 
-    def should_keep(self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]) -> bool:
+    def should_keep(
+        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
+    ) -> bool:
         return self.planner.should_keep(observation, instruction, list(context))
 
     def reseed(self, seed: int) -> None:

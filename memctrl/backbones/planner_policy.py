@@ -186,7 +186,9 @@ class ContextPlanner:
         unseen = [n for n in mentioned if n not in knowledge.objects]
         unseen = [n for n in unseen if f"navigate to the {n}" in action_names]
         irrelevant = sum(not any(o["name"] in mentioned for o in e.observation["objects"]) for e in context)
-        p_random = self.config.p_random_action + min(self.config.max_distraction, self.config.p_distract * irrelevant)
+        p_random = self.config.p_random_action + min(
+            self.config.max_distraction, self.config.p_distract * irrelevant
+        )
         if draw < p_random:
             name, reason = str(self.rng.choice(list(action_names))), "I try something different."
         elif draw < p_random + self.config.p_hallucinate and unseen:

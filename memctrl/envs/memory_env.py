@@ -168,7 +168,9 @@ class MemoryControlEnv(EnvBase):
         split = split or cfg.env.split
         eval_sets = [eval_set or cfg.env.eval_set] if isinstance(eval_set, str | None) else list(eval_set)
         num_envs = num_envs or cfg.env.num_envs
-        envs = [make_env(cfg.env, eval_set=eval_sets[k % len(eval_sets)], split=split) for k in range(num_envs)]
+        envs = [
+            make_env(cfg.env, eval_set=eval_sets[k % len(eval_sets)], split=split) for k in range(num_envs)
+        ]
         return cls(
             envs,
             backbone if backbone is not None else make_backbone(cfg.backbone),
