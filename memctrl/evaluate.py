@@ -1,8 +1,9 @@
 """Evaluate gates (none, complete, simple, μ heads, random, novelty) on BabyAI-EB's (or EmbodiedBench's) subsets.
 
 ``python -m memctrl.evaluate output_dir=runs/x`` evaluates the heads saved under ``runs/x/heads`` and every
-baseline; ``eval.methods=[none,complete]`` or ``eval.head=path/to/head`` narrows it down. The same functions
-serve the ``eval`` stage of ``python -m memctrl.train``.
+baseline, and writes ``runs/x/evaluate/results.{json,md}`` (the training run's own ``results.json`` is left as it
+is); ``'eval.methods=[none,head_rl]'`` or ``memory.horizon=8`` narrow or change it. Methods already evaluated at a
+horizon are read back from ``runs/x/eval/``. The same functions serve the ``eval`` stage of ``memctrl.train``.
 """
 
 from __future__ import annotations
@@ -112,7 +113,7 @@ def main(cfg: DictConfig) -> None:
     from memctrl.train import evaluate_methods, validate_config
 
     validate_config(cfg)
-    evaluate_methods(cfg)
+    evaluate_methods(cfg, report_dir=Path(cfg.output_dir) / "evaluate")
 
 
 if __name__ == "__main__":

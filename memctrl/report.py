@@ -7,6 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from memctrl.checkpoint import atomic_write_text
+
 SHORT = {"base": "Base", "common_sense": "Common", "complex_instruction": "Complex", "spatial": "Spatial",
          "long_horizon": "Long"}  # fmt: skip
 
@@ -63,13 +65,10 @@ def plot_sweep(sweep: dict[str, dict[str, dict]], path: Path) -> Path:
 
 def write_results(results: dict[str, Any], output_dir: Path, subsets: Sequence[str]) -> None:
     """Write ``results.json`` and ``results.md`` (plus ``sweep.png`` when there is a sweep)."""
-    output_dir.mkdir(parents=True, exist_ok=True)
-    tmp = output_dir / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(output_dir / "results.json")  # atomic: a reader never sees half a file
+    atomic_write_text(output_dir / "results.json", json.dumps(results, indent=2))  # never half a file
     text = ["# MemCtrl results", "", "Success (%) on the eval split, kept % of steps, invalid actions per episode,",
             "and W = success · (1 − kept%/100) (%).", "", results_table(results["methods"], subsets)]  # fmt: skip
     if "sweep" in results:
         text += ["", "## Horizon sweep (average success, %)", "", sweep_table(results["sweep"])]
         plot_sweep(results["sweep"], output_dir / "sweep.png")
-    (output_dir / "results.md").write_text("\n".join(text) + "\n")
+    atomic_write_text(output_dir / "results.md", "\n".join(text) + "\n")

@@ -275,8 +275,11 @@ def _check_finite(loss: torch.Tensor, stage: str, step: int, checkpoint: Path) -
         raise FloatingPointError(f"non-finite loss ({loss.item()}) in stage {stage} at step {step}; {kept}")
 
 
-def evaluate_methods(cfg: DictConfig, *, backbone: Any = None, logger: Any = None) -> dict[str, Any]:
-    """Evaluate ``cfg.eval.methods`` (and the horizon sweep) and write ``results.json`` / ``results.md``."""
+def evaluate_methods(
+    cfg: DictConfig, *, backbone: Any = None, logger: Any = None, report_dir: Path | None = None
+) -> dict[str, Any]:
+    """Evaluate ``cfg.eval.methods`` (and the horizon sweep) and write ``results.json`` / ``results.md`` under
+    ``report_dir`` (default: the output directory). Methods already evaluated there are read back, not rerun."""
     output_dir = Path(cfg.output_dir)
     backbone = backbone if backbone is not None else make_backbone(cfg.backbone)
     methods = list(cfg.eval.methods)
@@ -296,7 +299,7 @@ def evaluate_methods(cfg: DictConfig, *, backbone: Any = None, logger: Any = Non
     if sweep:
         results["sweep"] = sweep
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
-    write_results(results, output_dir, cfg.subsets)
+    write_results(results, report_dir or output_dir, cfg.subsets)
     for name, metrics in results["methods"].items():
         log_metrics(logger, {f"eval/{name}_success": metrics["success"]["avg"],
                              f"eval/{name}_kept_fraction": metrics["kept_fraction"]}, 0)  # fmt: skip

@@ -139,3 +139,18 @@ def test_bad_config_fails_at_start_up_before_writing_anything(tmp_path):
     with pytest.raises(ValueError, match="backbone.kind='llama' is not valid"):
         train(toy(tmp_path / "run", "backbone.kind=llama"))
     assert not (tmp_path / "run").exists()
+
+
+def test_python_m_memctrl_evaluate_reports_beside_the_run(toy_run):
+    out, results = toy_run
+    cmd = [sys.executable, "-m", "memctrl.evaluate", "--config-name", "toy", f"output_dir={out}",
+           "eval.methods=[none,head_rl]", "offline.compare_labels=false"]  # fmt: skip
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    report = json.loads((out / "evaluate" / "results.json").read_text())
+    assert report["methods"] == {
+        m: results["methods"][m] for m in ("none", "head_rl")
+    }  # read back, same numbers
+    assert (
+        set(json.loads((out / "results.json").read_text())["methods"]) == METHODS
+    )  # the run's own file is kept
