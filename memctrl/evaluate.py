@@ -44,8 +44,9 @@ def evaluate_gate(
     ``<results_dir>/<subset>/results/episode_{i}_final_res.json``, with a ``summary.json`` per subset.
     """
     records: list[EpisodeRecord] = []
-    for i, subset in enumerate(subsets):
-        backbone.reseed(cfg.seed + i)  # every gate meets the same agent randomness on a subset
+    for subset in subsets:
+        # Every gate meets the same agent randomness on a subset, whichever process plays it.
+        backbone.reseed(cfg.seed + list(cfg.subsets).index(subset))
         env = MemoryControlEnv.from_config(
             cfg,
             backbone=backbone,

@@ -47,6 +47,7 @@ from memctrl.evaluate import evaluate_gate
 from memctrl.factories import log_metrics, make_expert, make_logger, make_method_gate, validate_config
 from memctrl.heads import MemoryHead, make_memory_actor
 from memctrl.metrics import summarize
+from memctrl.parallel import run_jobs
 from memctrl.report import write_results
 
 STAGE_ORDER = ("expert", "offline", "online", "eval")
@@ -109,24 +110,14 @@ def run_expert(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
     """
     directory = output_dir / "expert"
     n, size = cfg.expert.episodes_per_subset, cfg.checkpoint.expert_chunk
-    chunks = []
-    for i, subset in enumerate(tqdm(cfg.subsets, desc="expert", disable=not cfg.progress)):
-        env = make_embodied_env(cfg.env, eval_set=subset, split="train")
-        for c, first in enumerate(range(0, n, size)):
-            path = directory / "chunks" / f"{i:02d}_{c:04d}.pt"
-            chunks.append(path)
-            if path.is_file():
-                continue
-            seed = cfg.seed * 1_000_003 + i * 10_007 + c
-            data, rows, stats = collect_expert_episodes(
-                env, make_expert(cfg, output_dir, seed=seed), backbone, num_episodes=min(size, n - first),
-                seed=seed, episode_offset=i * n + first, subset_id=i,
-            )  # fmt: skip
-            save_checkpoint(path, {"data": data.to_dict(), "rows": rows, "stats": stats, "subset": subset})
+    chunks = [(i, subset, c, first, min(size, n - first), directory / "chunks" / f"{i:02d}_{c:04d}.pt")
+              for i, subset in enumerate(cfg.subsets) for c, first in enumerate(range(0, n, size))]  # fmt: skip
+    missing = [job for job in chunks if not job[-1].is_file()]
+    run_jobs(cfg, collect_expert_chunk, missing, backbone)
     buffer = ExpertBuffer(directory, label_key=f"label_{cfg.expert.labels}", seed=cfg.seed)
     (directory / "texts.jsonl").unlink(missing_ok=True)
     per_subset: dict[str, list[dict]] = {}
-    for path in chunks:
+    for *_, path in chunks:
         chunk = load_checkpoint(path, "expert")
         data = TensorDict(chunk["data"], batch_size=[len(chunk["rows"])])
         buffer.extend(data, chunk["rows"])
@@ -143,6 +134,19 @@ def run_expert(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
     log_metrics(logger, {"rollout/expert_success": sum(s["success"] for s in stats.values()) / len(stats),
                          "rollout/expert_samples": len(buffer)}, 0)  # fmt: skip
     return buffer
+
+
+def collect_expert_chunk(
+    cfg: DictConfig, backbone: Any, i: int, subset: str, c: int, first: int, count: int, path: Path
+) -> None:
+    """Expert chunk ``c`` of subset ``i``: ``count`` episodes seeded by the chunk's position, saved atomically."""
+    seed = cfg.seed * 1_000_003 + i * 10_007 + c
+    env = make_embodied_env(cfg.env, eval_set=subset, split="train")
+    data, rows, stats = collect_expert_episodes(
+        env, make_expert(cfg, Path(cfg.output_dir), seed=seed), backbone, num_episodes=count, seed=seed,
+        episode_offset=i * cfg.expert.episodes_per_subset + first, subset_id=i, progress=cfg.progress,
+    )  # fmt: skip
+    save_checkpoint(path, {"data": data.to_dict(), "rows": rows, "stats": stats, "subset": subset})
 
 
 def run_offline(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) -> dict[str, MemoryHead]:
@@ -317,24 +321,34 @@ def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Pa
         if path.is_file():
             out[method] = json.loads(path.read_text())
             continue
-        records = evaluate_gate(
-            cfg, _gate(cfg, method, out, backbone), backbone, subsets=cfg.subsets,
-            num_episodes=cfg.eval.episodes, ask_agent_keep=method == "simple", desc=method,
-            results_dir=path.parent / method,
-        )  # fmt: skip
+        keep_rate = None
+        if method.startswith("random_"):
+            source = "head_" + method.removeprefix("random_")
+            if source not in out:
+                raise ValueError(f"eval.methods has {method!r} but not {source!r}, whose keep rate it copies")
+            keep_rate = out[source]["kept_fraction"]
+        if cfg.collector.num_workers > 1:
+            jobs = [(method, keep_rate, [subset], path.parent / method) for subset in cfg.subsets]
+        else:
+            jobs = [(method, keep_rate, list(cfg.subsets), path.parent / method)]
+        records = [r for part in run_jobs(cfg, evaluate_method, jobs, backbone) for r in part]
         out[method] = summarize(records, cfg.subsets)
         atomic_write_text(path, json.dumps(out[method]))
     return {m: out[m] for m in methods}
 
 
-def _gate(cfg: DictConfig, method: str, done: dict[str, dict], backbone: Any) -> Any:
-    keep_rate = None
-    if method.startswith("random_"):
-        source = "head_" + method.removeprefix("random_")
-        if source not in done:
-            raise ValueError(f"eval.methods has {method!r} but not {source!r}, whose keep rate it copies")
-        keep_rate = done[source]["kept_fraction"]
-    return make_method_gate(cfg, method, embedding_dim=backbone.embedding_dim, keep_rate=keep_rate)
+def evaluate_method(
+    cfg: DictConfig,
+    backbone: Any,
+    method: str,
+    keep_rate: float | None,
+    subsets: list[str],
+    results_dir: Path,
+) -> list:
+    """One evaluation method on ``subsets`` (a job for ``run_jobs``)."""
+    gate = make_method_gate(cfg, method, embedding_dim=backbone.embedding_dim, keep_rate=keep_rate)
+    return evaluate_gate(cfg, gate, backbone, subsets=subsets, num_episodes=cfg.eval.episodes,
+                         ask_agent_keep=method == "simple", desc=method, results_dir=results_dir)  # fmt: skip
 
 
 @hydra.main(config_path="../configs", config_name="default", version_base="1.3")

@@ -154,3 +154,19 @@ def test_python_m_memctrl_evaluate_reports_beside_the_run(toy_run):
     assert (
         set(json.loads((out / "results.json").read_text())["methods"]) == METHODS
     )  # the run's own file is kept
+
+
+def test_parallel_expert_and_eval_workers_reproduce_one_process(toy_run, tmp_path):
+    out, results = toy_run
+    parallel = train(toy(tmp_path, "collector.num_workers=2"))
+    one = torch.load(out / "expert" / "chunks" / "04_0000.pt", weights_only=True)
+    two = torch.load(tmp_path / "expert" / "chunks" / "04_0000.pt", weights_only=True)
+    assert one["rows"] == two["rows"]
+    torch.testing.assert_close(one["data"]["embedding"], two["data"]["embedding"])
+    for method in (
+        "none",
+        "complete",
+        "simple",
+        "novelty",
+    ):  # the random_* controls restart their draws per subset
+        assert parallel["methods"][method] == results["methods"][method]

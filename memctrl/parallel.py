@@ -1,0 +1,44 @@
+"""Expert collection and evaluation in worker processes (``collector.num_workers > 1``).
+
+Both stages split into independent jobs (an expert chunk; one method on one subset), each seeded by its position,
+so the workers produce what one process would: expert chunks byte for byte, evaluation for every gate but the
+``random_*`` controls (whose generator then restarts per subset). Each worker builds its own backbone from the
+config once (a real MLLM per worker, as with the online collectors) and keeps it for the jobs it runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+_WORKER_BACKBONE: Any = None  # one per worker process, built on its first job
+
+
+def run_jobs(cfg: DictConfig, job: Callable[..., Any], args: Sequence[tuple], backbone: Any) -> list[Any]:
+    """``job(cfg, backbone, *a)`` for every ``a`` in ``args``: here with ``backbone`` when ``num_workers`` is 1,
+    else in ``collector.num_workers`` spawned processes, each with its own backbone."""
+    if cfg.collector.num_workers <= 1 or len(args) <= 1:
+        return [job(cfg, backbone, *a) for a in args]
+    container = OmegaConf.to_container(cfg, resolve=True)
+    workers = min(cfg.collector.num_workers, len(args))
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_in_worker, container, job, a) for a in args]
+        return [f.result() for f in futures]
+
+
+def _in_worker(container: dict, job: Callable[..., Any], args: tuple) -> Any:
+    global _WORKER_BACKBONE
+    import torch
+
+    from memctrl.backbones import make_backbone
+
+    cfg = OmegaConf.create(container)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    if _WORKER_BACKBONE is None:
+        _WORKER_BACKBONE = make_backbone(cfg.backbone)
+    return job(cfg, _WORKER_BACKBONE, *args)
