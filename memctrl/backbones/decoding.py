@@ -13,6 +13,7 @@ Like EmbodiedBench, the plan stops at the first entry that names no valid action
 from __future__ import annotations
 
 import difflib
+import functools
 import re
 from collections.abc import Sequence
 from typing import Any
@@ -152,7 +153,7 @@ def _is_action_dict(value: dict) -> bool:
 def _resolve(entries: list[Any], action_names: list[str]) -> list[str]:
     if not action_names:
         return []
-    lookup = {_normalize(name): name for name in reversed(action_names)}  # the first of duplicates wins
+    lookup = _lookup(tuple(action_names))
     plan = []
     for entry in entries:
         name, action_id = _name_and_id(entry)
@@ -166,6 +167,12 @@ def _resolve(entries: list[Any], action_names: list[str]) -> list[str]:
             break
         plan.append(action)
     return plan
+
+
+@functools.lru_cache(maxsize=256)
+def _lookup(action_names: tuple[str, ...]) -> dict[str, str]:
+    # Normalised name -> name; the first of duplicates wins. Cached: an episode decodes against one list.
+    return {_normalize(name): name for name in reversed(action_names)}
 
 
 def _name_and_id(entry: Any) -> tuple[str | None, int | None]:

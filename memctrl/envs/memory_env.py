@@ -114,15 +114,14 @@ class MemoryControlEnv(EnvBase):
         dim = backbone.embedding_dim
         self._observations: list[dict[str, Any] | None] = [None] * batch
         self._responses: list[str] = [EMPTY_PLAN] * batch
-        self._state = TensorDict(
-            embedding=torch.zeros(batch, dim),
-            max_similarity=torch.full((batch, 1), -1.0),
-            agent_keep=torch.zeros(batch, 1),
-            episode_index=torch.zeros(batch, 1, dtype=torch.int64),
-            task_success=torch.zeros(batch, 1),
-            action_valid=torch.ones(batch, 1),
-            batch_size=[batch],
-        )
+        # The current observation of every sub-episode: the embedding as one tensor, the rest as Python lists
+        # (per-row writes into tensors cost more than the planner's whole step); _output packs them.
+        self._embedding = torch.zeros(batch, dim)  # (B, D)
+        self._max_similarity = [-1.0] * batch
+        self._agent_keep = [0.0] * batch
+        self._episode_index = [0] * batch
+        self._task_success = [0.0] * batch
+        self._action_valid = [1.0] * batch
         self._descriptions = [""] * batch
         # Per sub-episode: the step infos of the running episode, and of the last finished one (for
         # EmbodiedBench's per-episode result files).
@@ -197,17 +196,16 @@ class MemoryControlEnv(EnvBase):
             self.banks[k].clear()
             self._infos[k] = []
             self._started[k] = time.perf_counter()
-            self._state["episode_index"][k] = index
-            self._state["task_success"][k] = 0.0
-            self._state["action_valid"][k] = 1.0
+            self._episode_index[k] = index
+            self._task_success[k] = 0.0
+            self._action_valid[k] = 1.0
         self._refresh(indices)
         return self._output()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keep = tensordict["action"].reshape(-1) > 0.5  # (B,)
+        keep = (tensordict["action"].reshape(-1) > 0.5).tolist()  # (B,) as bools
         batch = self.batch_size[0]
-        reward = torch.zeros(batch, 1)
-        done = torch.zeros(batch, 1, dtype=torch.bool)
+        reward, done = [0.0] * batch, [False] * batch
         running = []
         for k in range(batch):
             env, bank, observation = self.envs[k], self.banks[k], self._observations[k]
@@ -225,17 +223,17 @@ class MemoryControlEnv(EnvBase):
                 action=action,
                 feedback=info["env_feedback"],
                 step=int(observation.get("env_step", 0)),
-                embedding=self._state["embedding"][k].clone(),
+                embedding=self._embedding[k].clone(),
                 success=bool(valid),
             )
-            update_memory(bank, entry, bool(keep[k]))
+            update_memory(bank, entry, keep[k])
             success = float(info["task_success"])
             reward[k] = paper_reward(
                 success, valid, success_weight=self.success_weight, valid_weight=self.valid_weight,
                 valid_offset=self.valid_offset,
             )  # fmt: skip
-            self._state["task_success"][k] = success
-            self._state["action_valid"][k] = valid
+            self._task_success[k] = success
+            self._action_valid[k] = valid
             self._observations[k] = next_observation
             done[k] = bool(env_done)
             if env_done:
@@ -243,11 +241,17 @@ class MemoryControlEnv(EnvBase):
             else:
                 running.append(k)
         for k in set(range(batch)) - set(running):
-            self._state["embedding"][k] = 0.0
+            self._embedding[k] = 0.0
             self._descriptions[k] = self._observations[k].get("description", "")
         self._refresh(running)
         out = self._output()
-        out.update({"reward": reward, "done": done, "terminated": done.clone()})
+        out.update(
+            {
+                "reward": _column(reward),
+                "done": _column(done, torch.bool),
+                "terminated": _column(done, torch.bool),
+            }
+        )
         return out
 
     def _set_seed(self, seed: int | None) -> None:
@@ -277,17 +281,30 @@ class MemoryControlEnv(EnvBase):
         for row, k in enumerate(indices):
             self._responses[k] = responses[row]
             embedding = embeddings[row].float()
-            self._state["embedding"][k] = embedding
-            self._state["max_similarity"][k] = _max_cosine(embedding, self.banks[k])
+            self._embedding[k] = embedding
+            self._max_similarity[k] = _max_cosine(embedding, self.banks[k])
             self._descriptions[k] = observations[row].get("description", "")
             if self.ask_agent_keep:
                 keep = self.backbone.should_keep(observations[row], instructions[row], contexts[row])
-                self._state["agent_keep"][k] = float(keep)
+                self._agent_keep[k] = float(keep)
 
     def _output(self) -> TensorDictBase:
-        out = self._state.clone()
-        out["description"] = NonTensorStack(*self._descriptions)
-        return out
+        return TensorDict(
+            {
+                "embedding": self._embedding.clone(),
+                "max_similarity": _column(self._max_similarity),
+                "agent_keep": _column(self._agent_keep),
+                "episode_index": _column(self._episode_index, torch.int64),
+                "task_success": _column(self._task_success),
+                "action_valid": _column(self._action_valid),
+                "description": NonTensorStack(*self._descriptions),
+            },
+            batch_size=self.batch_size,
+        )
+
+
+def _column(values: list, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    return torch.tensor(values, dtype=dtype).unsqueeze(-1)  # (B, 1)
 
 
 def _max_cosine(embedding: torch.Tensor, bank: MemoryBank) -> float:
