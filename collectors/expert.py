@@ -106,9 +106,10 @@ class ExpertBuffer:
         batch_size: samples per ``sample()``.
         label_key: ``"label_paper"`` or ``"label_hindsight"``: the label that is balanced and exposed as ``label``.
         seed: seeds the sampler (its own generator, so sampling is reproducible).
-        in_memory: sample from a RAM copy (``LazyTensorStorage``) instead of the memmap: random gathers from
-            memmap files cost ~1 ms per key and batch, more than a head's training step. The memmap stays the
-            persisted form; ``save`` writes it either way.
+        in_memory: sample from a RAM copy (``LazyTensorStorage``) instead of the memmap. On an idle machine
+            both sample at the same rate (``benchmarks/offline_throughput.py``: ratio 0.99); with the cores
+            contended, the memmap's page faults slowed offline training several-fold, so the training stage
+            reads the RAM copy. The memmap stays the persisted form; ``save`` writes it either way.
     """
 
     def __init__(
