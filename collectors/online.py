@@ -42,6 +42,10 @@ class MemoryEnvFactory:
                                             seed=seed)  # fmt: skip
 
 
+def _flatten(batch: Any) -> Any:
+    return batch.reshape(-1)
+
+
 def make_online_collector(
     env: Any,
     policy: Any,
@@ -87,6 +91,8 @@ def make_online_collector(
 
         return RayCollector(
             [env] * num_workers, policy, frames_per_batch=frames, sync=sync, collector_class=Collector,
+            total_frames=2**62,  # RayCollector stops at once on -1 (the others read it as "forever")
+            postproc=_flatten,  # it stacks a leading worker dim; the losses want the flat "cat" layout
             collector_kwargs=[{"create_env_kwargs": {"seed": seed + w}, **common} for w in range(num_workers)],
         )  # fmt: skip
     multi = MultiSyncCollector if sync else MultiAsyncCollector
