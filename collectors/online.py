@@ -42,10 +42,6 @@ class MemoryEnvFactory:
                                             seed=seed)  # fmt: skip
 
 
-def _flatten(batch: Any) -> Any:
-    return batch.reshape(-1)
-
-
 def make_online_collector(
     env: Any,
     policy: Any,
@@ -89,12 +85,20 @@ def make_online_collector(
     if backend == "ray":
         from torchrl.collectors.distributed import RayCollector
 
-        return RayCollector(
-            [env] * num_workers, policy, frames_per_batch=frames, sync=sync, collector_class=Collector,
+        # RayCollector's sync mode torch.stack()s the workers' batches, which differ in length (complete episodes)
+        # and would hold num_workers * episodes_per_batch episodes: each yielded batch is one worker's instead.
+        if sync and num_workers > 1:
+            raise ValueError(
+                "collector.backend=ray with collector.num_workers > 1 needs collector.sync=false: RayCollector's "
+                "sync mode stacks the workers' batches, and batches of complete episodes differ in length"
+            )
+        collector = RayCollector(
+            [env] * num_workers, policy, frames_per_batch=frames, sync=False, collector_class=Collector,
             total_frames=2**62,  # RayCollector stops at once on -1 (the others read it as "forever")
-            postproc=_flatten,  # it stacks a leading worker dim; the losses want the flat "cat" layout
             collector_kwargs=[{"create_env_kwargs": {"seed": seed + w}, **common} for w in range(num_workers)],
         )  # fmt: skip
+        collector.update_policy_weights_()  # the first sync: RayCollector warns when iterated before one
+        return collector
     multi = MultiSyncCollector if sync else MultiAsyncCollector
     return multi(
         [env] * num_workers,
@@ -103,3 +107,15 @@ def make_online_collector(
         create_env_kwargs=[{"seed": seed + w} for w in range(num_workers)],
         **common,
     )
+
+
+def shutdown_collector(collector: Any) -> None:
+    """``collector.shutdown()`` and its weight-sync schemes'.
+
+    torchrl 0.14.1's multi-process collectors leave their ``SharedMemWeightSyncScheme`` to ``__del__``, whose queue
+    put never returns when it runs at interpreter exit; after an exception the traceback keeps the collector alive
+    until then, so the process hangs instead of exiting.
+    """
+    collector.shutdown()
+    for scheme in (collector._weight_sync_schemes or {}).values():
+        scheme.shutdown()

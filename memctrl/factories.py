@@ -42,6 +42,8 @@ def validate_config(cfg: DictConfig) -> None:
     _choice(cfg.online.baseline, ("mean", "none"), "online.baseline")
     _choice(cfg.online.init, ("scratch", "offline"), "online.init")
     _choice(cfg.collector.backend, ("local", "ray"), "collector.backend")
+    if cfg.collector.backend == "ray" and cfg.collector.num_workers > 1 and cfg.collector.sync:
+        raise ValueError("collector.backend=ray with collector.num_workers > 1 needs collector.sync=false")
     if cfg.collector.num_workers < 1:
         raise ValueError(f"collector.num_workers must be >= 1, got {cfg.collector.num_workers}")
     _choice(cfg.restart_stage, (None, "expert", "offline", "online", "eval"), "restart_stage")

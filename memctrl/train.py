@@ -37,7 +37,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from collectors.expert import ExpertBuffer, collect_expert_episodes
-from collectors.online import MemoryEnvFactory, make_online_collector
+from collectors.online import MemoryEnvFactory, make_online_collector, shutdown_collector
 from losses import MemoryBCELoss, MemoryReinforceLoss
 from memctrl.backbones import make_backbone
 from memctrl.checkpoint import RunState, atomic_write_text, load_checkpoint, save_checkpoint
@@ -241,7 +241,9 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
                 _save(checkpoint, head, optimizer, iteration + 1)
         bar.close()
     finally:
-        collector.shutdown()
+        shutdown_collector(collector)
+        if cfg.torch_threads:  # MultiSyncCollector.shutdown() resets torch's thread count
+            torch.set_num_threads(cfg.torch_threads)
     head.save_pretrained(output_dir / "heads" / "rl")
     return head
 

@@ -11,7 +11,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 
-from collectors.online import MAX_EPISODE_STEPS, MemoryEnvFactory, make_online_collector
+from collectors.online import MAX_EPISODE_STEPS, MemoryEnvFactory, make_online_collector, shutdown_collector
 from memctrl.envs.memory_env import paper_reward
 from memctrl.heads import MemoryHead, make_memory_actor
 
@@ -26,15 +26,6 @@ MAX_STALE_BATCHES = 6
 def toy_cfg():
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         return compose(config_name="toy")
-
-
-def shutdown(collector) -> None:
-    """``collector.shutdown()`` and its weight-sync schemes'. torchrl 0.14.1's multi-process collectors leave
-    the scheme to ``__del__``, whose queue put never returns at interpreter exit, where a failed test's
-    traceback keeps the collector alive: the suite would hang instead of failing."""
-    collector.shutdown()
-    for scheme in (collector._weight_sync_schemes or {}).values():
-        scheme.shutdown()
 
 
 def make_factory(cfg) -> MemoryEnvFactory:
@@ -102,7 +93,7 @@ def sync_collection(
     try:
         yield collector, iter(collector), head, optimizer
     finally:
-        shutdown(collector)
+        shutdown_collector(collector)
 
 
 def test_two_workers_yield_complete_sane_episodes(sync_collection, toy_cfg):
@@ -149,7 +140,7 @@ def test_async_workers_yield_complete_episodes(toy_cfg):
             assert_complete_episodes(batch, EPISODES)
             assert_sane(batch, toy_cfg)
     finally:
-        shutdown(collector)
+        shutdown_collector(collector)
 
 
 def test_ray_backend_collects_complete_episodes(toy_cfg):
@@ -174,5 +165,12 @@ def test_ray_backend_collects_complete_episodes(toy_cfg):
         assert_sane(batch, toy_cfg)
     finally:
         if collector is not None:
-            shutdown(collector)
+            shutdown_collector(collector)
         ray.shutdown()
+
+
+def test_ray_backend_refuses_sync_with_several_workers(toy_cfg):
+    # RayCollector's sync mode stacks the workers' batches, which differ in length.
+    with pytest.raises(ValueError, match="collector.sync=false"):
+        make_online_collector(make_factory(toy_cfg), make_memory_actor(make_head(toy_cfg)), num_workers=2,
+                              episodes_per_batch=EPISODES, backend="ray", seed=toy_cfg.seed)  # fmt: skip
