@@ -68,5 +68,10 @@ class EchoBackbone:
     def should_keep(self, observation, instruction, context):
         return len(context) == 0
 
+    def should_keep_batch(self, observations, instructions, contexts):
+        return [
+            self.should_keep(o, i, c) for o, i, c in zip(observations, instructions, contexts, strict=True)
+        ]
+
     def reseed(self, seed):
         pass

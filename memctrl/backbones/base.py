@@ -59,6 +59,15 @@ class Backbone(Protocol):
         """The μ_Simple baseline: the agent itself says whether to keep the current observation."""
         ...
 
+    def should_keep_batch(
+        self,
+        observations: Sequence[dict[str, Any]],
+        instructions: Sequence[str],
+        contexts: Sequence[Sequence[MemoryEntry]],
+    ) -> list[bool]:
+        """``should_keep`` for B episodes (one batched call for a real MLLM)."""
+        ...
+
     def reseed(self, seed: int) -> None:
         """Restart the agent's sampling randomness (each gate is evaluated under the same random numbers)."""
         ...

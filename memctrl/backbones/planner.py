@@ -81,5 +81,15 @@ class PlannerBackbone:
     ) -> bool:
         return self.planner.should_keep(observation, instruction, list(context))
 
+    def should_keep_batch(
+        self,
+        observations: Sequence[dict[str, Any]],
+        instructions: Sequence[str],
+        contexts: Sequence[Sequence[MemoryEntry]],
+    ) -> list[bool]:
+        return [
+            self.should_keep(o, i, c) for o, i, c in zip(observations, instructions, contexts, strict=True)
+        ]
+
     def reseed(self, seed: int) -> None:
         self.planner = ContextPlanner(replace(self.planner.config, seed=seed))

@@ -284,8 +284,9 @@ class MemoryControlEnv(EnvBase):
             self._embedding[k] = embedding
             self._max_similarity[k] = _max_cosine(embedding, self.banks[k])
             self._descriptions[k] = observations[row].get("description", "")
-            if self.ask_agent_keep:
-                keep = self.backbone.should_keep(observations[row], instructions[row], contexts[row])
+        if self.ask_agent_keep:  # μ_Simple: one more batched agent call, asking whether to keep
+            keeps = self.backbone.should_keep_batch(observations, instructions, contexts)
+            for k, keep in zip(indices, keeps, strict=True):
                 self._agent_keep[k] = float(keep)
 
     def _output(self) -> TensorDictBase:
