@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 
@@ -80,8 +79,3 @@ def make_gate(
             raise ValueError("the head gate needs a trained MemoryHead (head=...)")
         return make_memory_actor(head)
     raise ValueError(f"unknown gate {name!r}; valid gates: {GATES}")
-
-
-def keep_rate_of(data: TensorDictBase) -> float:
-    """Fraction of steps kept in rollout ``data``."""
-    return float(data["action"].float().mean())
