@@ -53,7 +53,8 @@ from memctrl.report import write_results
 STAGE_ORDER = ("expert", "offline", "online", "eval")
 # What restart_stage=<stage> discards, relative to the output directory.
 STAGE_FILES = {
-    "expert": ["expert"],
+    # Not expert/cache: an API expert's cached responses cost money and stay valid for a rerun.
+    "expert": ["expert/chunks", "expert/buffer", "expert/texts.jsonl", "expert/stats.json"],
     "offline": ["checkpoints/offline_paper.pt", "checkpoints/offline_hindsight.pt", "heads/offline",
                 "heads/offline_hindsight"],
     "online": ["checkpoints/online.pt", "heads/rl"],
@@ -316,9 +317,8 @@ def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Pa
     """Every method at ``cfg.memory.horizon``; each method's summary is saved as it finishes (resumable)."""
     tag = "unlimited" if cfg.memory.horizon is None else f"h{cfg.memory.horizon}"
     out: dict[str, dict] = {}
-    for method in sorted(
-        methods, key=lambda m: m.startswith("random_")
-    ):  # random_* copies a head's keep rate
+    # random_* copies a head's keep rate, so the heads go first.
+    for method in sorted(methods, key=lambda m: m.startswith("random_")):
         path = output_dir / "eval" / tag / f"{method}.json"
         if path.is_file():
             out[method] = json.loads(path.read_text())

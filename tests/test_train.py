@@ -170,3 +170,13 @@ def test_parallel_expert_and_eval_workers_reproduce_one_process(toy_run, tmp_pat
         "novelty",
     ):  # the random_* controls restart their draws per subset
         assert parallel["methods"][method] == results["methods"][method]
+
+
+def test_restart_stage_expert_redoes_the_buffer_but_keeps_the_api_cache(tmp_path):
+    train(toy(tmp_path, "stage=expert"))
+    cached = tmp_path / "expert" / "cache" / "response.json"
+    cached.parent.mkdir(parents=True)
+    cached.write_text("{}")  # stands for an API expert's paid-for responses
+    train(toy(tmp_path, "stage=expert", "restart_stage=expert"))
+    assert cached.read_text() == "{}"
+    assert (tmp_path / "expert" / "buffer" / "storage_metadata.json").is_file()
