@@ -261,3 +261,16 @@ def test_irrelevant_context_distracts_the_planner():
     assert len({json.dumps(r["executable_plan"]) for r in focused}) == 1  # no context: always the plan
     plans = [r["reasoning_and_reflection"] for r in distracted]
     assert 0.4 < sum(p == "I try something different." for p in plans) / len(plans) < 0.6  # 5 x 0.1 = 0.5
+
+
+def test_with_nothing_new_to_explore_it_leaves_through_a_door_in_view_without_memory():
+    # The grey door was passed (in context); nothing else is known. Without tracking how long it has looked
+    # around, it sometimes turns and sometimes goes back through the door it sees.
+    planner, task = ContextPlanner(PERFECT), "pick up the red ball"
+    went = [entry(observation(sighting("grey door", distance=1, state="open")), "go through the grey door")]
+    here = observation(sighting("grey door", state="open", distance=2))
+    actions = {action_of(planner, here, task, went) for _ in range(40)}
+    assert actions == {"go through the grey door", "turn left", "turn right"}
+    # A passed door out of view is not an exit: it turns to look for one.
+    away = observation()
+    assert {action_of(planner, away, task, went) for _ in range(20)} <= {"turn left", "turn right"}

@@ -14,7 +14,10 @@ the random generator that drives its imperfections. Each call it:
    needs the step-0 observation, "the key in the same room as the grey box" needs both sightings);
 4. acts on a known target (navigate, pick up, put down, open, fetching a locked door's key first), or explores:
    unlock a known locked door whose key it knows, open a closed door, go through an open door it has no record
-   of going through, else turn. Doors a later "open" goal names are left closed.
+   of going through; with nothing new to explore, leave through an open door in view half the time (the one
+   passed longest ago), else turn. It does not count how long it has looked around, so exploring needs no
+   memory of its own recent steps; what it needs memory for is what it saw and did. Doors a later "open" goal
+   names are left closed.
 
 Imperfections (``PlannerConfig``) mimic a weak MLLM, each drawn per call:
 
@@ -95,7 +98,6 @@ class _Knowledge:
     carrying: str | None
     env_step: int
     gone_through: list[str] = field(default_factory=list)  # doors, oldest first
-    recent_actions: list[str] = field(default_factory=list)
 
     @classmethod
     def build(cls, observation: dict, context: Sequence[MemoryEntry]) -> _Knowledge:
@@ -120,7 +122,6 @@ class _Knowledge:
             carrying=observation["carrying"],
             env_step=observation["env_step"],
             gone_through=gone,
-            recent_actions=[e.action for e in sorted(context, key=lambda e: e.step)][-3:],
         )
 
     def facing(self, name: str) -> bool:
@@ -329,11 +330,13 @@ class ContextPlanner:
         fresh = [n for n in ranked if doors[n]["state"] == "open" and n not in k.gone_through]
         if fresh:
             return f"go through the {fresh[0]}", why + f" I go through the {fresh[0]}."
-        turning = len(k.recent_actions) == 3 and all(a.startswith("turn") for a in k.recent_actions)
-        passed = [n for n in ranked if doors[n]["state"] == "open"]
-        if turning and passed:
-            # Looked all around: leave through the door passed longest ago (the last one leads back).
-            name = min(passed, key=lambda n: max(i for i, d in enumerate(k.gone_through) if d == n))
+        # Nothing new to explore: half the time leave through an open door in view (the one passed longest
+        # ago), else turn. A memoryless rule: how long it has looked around is not something it tracks.
+        passed = [n for n in ranked if doors[n]["state"] == "open" and n in k.in_view]
+        draw = self.rng.random()
+        if passed and draw < 0.5:
+            order = {d: i for i, d in enumerate(k.gone_through)}  # latest passage of each door
+            name = min(passed, key=lambda n: order.get(n, -1))
             return f"go through the {name}", why + f" I go back through the {name}."
         side = "left" if self.rng.random() < 0.5 else "right"
         return f"turn {side}", why + " I look around."
