@@ -50,7 +50,7 @@ def samples_per_s(cfg: DictConfig, directory: Path, *, in_memory: bool, steps: i
     buffer = ExpertBuffer.load(directory, batch_size=cfg.offline.batch_size, label_key=label_key,
                                seed=cfg.seed, in_memory=in_memory)  # fmt: skip
     buffer.balance()
-    loss_module = MemoryBCELoss(make_memory_actor(MemoryHead(buffer.storage[0]["embedding"].shape[-1],
+    loss_module = MemoryBCELoss(make_memory_actor(MemoryHead(buffer.storage[0]["embedding_paper"].shape[-1],
                                                              hidden_dim=cfg.offline.hidden_dim)))  # fmt: skip
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.offline.lr)
     buffer.sample()  # warm-up

@@ -6,10 +6,18 @@ labelled. Two label rules are stored side by side:
 
 - ``label_paper`` (default): positive if the expert's action was valid (``last_action_success``) or its episode
   succeeded, else negative;
-- ``label_hindsight`` (ours): positive if the episode needed this entry of memory later: the observation was
-  the first sighting of an object the instruction names or a later valid action targets (a condition to
-  settle, a reference object, a key, a put-next destination), or its action made task progress (an agent that
-  forgets a finished subgoal does it again).
+- ``label_hindsight`` (ours): positive if the episode needed this entry of memory later and the memory did not
+  already hold it: the observation shows an object the instruction names or a later valid action targets (a
+  condition to settle, a reference object, a key, a put-next destination, a door to pass) that no entry of the
+  context kept so far shows; or its action made task progress (an agent that forgets a finished subgoal does
+  it again); or its action changed what no later observation shows (it passed a door or put an object down,
+  and an agent that forgets it goes back or picks the object up again). The context is the one the rule's own
+  labels build, cut to the horizon.
+
+The student's embedding of step t is taken with the context the rule's labels would have given it (a memory
+bank fed by those labels, cut to ``horizon``), so μ learns from the inputs it will see when it gates: one
+``embedding_paper`` and one ``embedding_hindsight`` column (one computation, shared, for a backbone whose
+embedding ignores the context).
 
 An expert that never fails gives almost no negatives under the paper's rule (GPT-4o succeeds ~57% of the time),
 so ``FallibleExpert`` replaces the expert's action by a uniformly random skill with probability ``p_random``.
@@ -23,6 +31,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections import deque
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, Literal
@@ -32,6 +41,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 from tqdm import tqdm
+
+from memctrl.memory import MemoryBank, MemoryEntry, update_memory
 
 LABEL_RULES = ("paper", "hindsight")
 _TARGET = re.compile(r"^(?:navigate to|pick up|open|go through) the (\w+ \w+)$")
@@ -76,19 +87,26 @@ def action_target(action: str) -> str | None:
 
 
 def label_episode(
-    steps: list[dict[str, Any]], success: bool, instruction: str = ""
+    steps: list[dict[str, Any]], success: bool, instruction: str = "", horizon: int | None = None
 ) -> tuple[list[float], list[float]]:
     """Both label rules for one episode's steps (``visible``: names in view, ``action``, ``valid``,
-    ``progress``: whether the action raised ``task_progress``)."""
+    ``progress``: whether the action raised ``task_progress``); ``horizon`` cuts the hindsight rule's context."""
     paper = [float(step["valid"] or success) for step in steps]
-    hindsight, seen = [], set()
+    hindsight: list[float] = []
+    context: deque[set[str]] = deque(maxlen=horizon)  # what each kept entry shows, newest last
     for t, step in enumerate(steps):
         later = {action_target(s["action"]) for s in steps[t + 1 :] if s["valid"]} - {None}
         relevant = {name for name in step["visible"] if name in later or _names(instruction, name)}
-        novel = relevant - seen
-        seen |= step["visible"]
-        hindsight.append(float(bool(novel) or step["progress"]))
+        keep = bool(relevant - set().union(*context)) or step["progress"] or _changes_unseen(step)
+        hindsight.append(float(keep))
+        if keep:
+            context.append(step["visible"])
     return paper, hindsight
+
+
+def _changes_unseen(step: dict[str, Any]) -> bool:
+    """A valid step whose effect later observations do not show: passing a door, putting an object down."""
+    return step["valid"] and step["action"].startswith(("go through the ", "put down"))
 
 
 def _names(instruction: str, name: str) -> bool:
@@ -104,7 +122,8 @@ class ExpertBuffer:
     Keyword Args:
         capacity: the most samples held.
         batch_size: samples per ``sample()``.
-        label_key: ``"label_paper"`` or ``"label_hindsight"``: the label that is balanced and exposed as ``label``.
+        label_key: ``"label_paper"`` or ``"label_hindsight"``: the label that is balanced and exposed as ``label``
+            (and that rule's embedding column as ``embedding``).
         seed: seeds the sampler (its own generator, so sampling is reproducible).
         in_memory: sample from a RAM copy (``LazyTensorStorage``) instead of the memmap. On an idle machine
             both sample at the same rate (``benchmarks/offline_throughput.py``: ratio 0.99); with the cores
@@ -163,8 +182,10 @@ class ExpertBuffer:
         return {"positives": positives, "negatives": negatives}
 
     def sample(self) -> TensorDict:
+        """A class-balanced batch, with the rule's label as ``label`` and its embedding as ``embedding``."""
         batch = self.buffer.sample()
         batch["label"] = batch[self.label_key]
+        batch["embedding"] = batch[self.label_key.replace("label_", "embedding_", 1)]
         return batch
 
     def save(self) -> None:
@@ -202,17 +223,22 @@ def collect_expert_episodes(
     seed: int = 0,
     episode_offset: int = 0,
     subset_id: int = 0,
+    horizon: int | None = None,
     progress: bool = False,
 ) -> tuple[TensorDict, list[dict[str, Any]], dict[str, float]]:
     """Roll out ``expert`` for ``num_episodes`` on ``env`` and label every step.
 
+    ``horizon`` is the memory horizon of the contexts the student's embeddings are taken with (see the module
+    docstring).
+
     Returns:
-        a flat TensorDict (``embedding`` (N, D), ``label_paper`` / ``label_hindsight`` / ``valid`` (N, 1),
-        ``episode_id`` / ``step`` / ``subset_id`` (N, 1)), the matching text rows, and summary statistics.
+        a flat TensorDict (``embedding_paper`` / ``embedding_hindsight`` (N, D), ``label_paper`` /
+        ``label_hindsight`` / ``valid`` (N, 1), ``episode_id`` / ``step`` / ``subset_id`` (N, 1)), the matching
+        text rows, and summary statistics.
     """
     rng = np.random.default_rng(seed)
     rows: list[dict[str, Any]] = []
-    embeddings: list[torch.Tensor] = []
+    embeddings: dict[str, list[torch.Tensor]] = {rule: [] for rule in LABEL_RULES}
     successes = 0
     for e in tqdm(range(num_episodes), desc="expert", disable=not progress, leave=False):
         index = (
@@ -225,10 +251,10 @@ def collect_expert_episodes(
         instruction = env.episode_language_instruction
         steps, done, info = [], False, {"task_success": 0.0}
         progress = 0.0
+        observations: list[dict[str, Any]] = []
         while not done:
             action = expert.act(env)
-            with torch.no_grad():
-                embeddings.append(backbone.embed(observation, instruction).float())
+            observations.append(observation)
             next_observation, _, done, info = env.step(action)
             expert.update(info)
             steps.append(
@@ -245,7 +271,13 @@ def collect_expert_episodes(
             progress = max(progress, float(info["task_progress"]))
         success = bool(info["task_success"])
         successes += success
-        paper, hindsight = label_episode(steps, success, instruction)
+        paper, hindsight = label_episode(steps, success, instruction, horizon)
+        labels = {"paper": paper, "hindsight": hindsight}
+        for rule in LABEL_RULES:
+            if rule != LABEL_RULES[0] and not backbone.embeds_context:
+                embeddings[rule] += embeddings[LABEL_RULES[0]][-len(steps) :]  # the same inputs
+                continue
+            embeddings[rule] += _embed_with_context(backbone, observations, steps, instruction, labels[rule], horizon)
         for t, step in enumerate(steps):
             rows.append(
                 {
@@ -269,13 +301,16 @@ def collect_expert_episodes(
         return torch.tensor([[float(row[key])] for row in rows], dtype=dtype)  # (N, 1)
 
     data = TensorDict(
-        embedding=torch.stack(embeddings) if embeddings else torch.zeros(0, backbone.embedding_dim),
-        label_paper=column("label_paper"),
-        label_hindsight=column("label_hindsight"),
-        valid=column("valid"),
-        episode_id=column("episode_id", torch.int64),
-        step=column("step", torch.int64),
-        subset_id=column("subset_id", torch.int64),
+        {
+            **{f"embedding_{rule}": torch.stack(embeddings[rule]) if rows else torch.zeros(0, backbone.embedding_dim)
+               for rule in LABEL_RULES},  # fmt: skip
+            "label_paper": column("label_paper"),
+            "label_hindsight": column("label_hindsight"),
+            "valid": column("valid"),
+            "episode_id": column("episode_id", torch.int64),
+            "step": column("step", torch.int64),
+            "subset_id": column("subset_id", torch.int64),
+        },
         batch_size=[n],
     )
     stats = {
@@ -284,3 +319,22 @@ def collect_expert_episodes(
         "samples": float(n),
     }
     return data, rows, stats
+
+
+def _embed_with_context(
+    backbone: Any,
+    observations: list[dict[str, Any]],
+    steps: list[dict[str, Any]],
+    instruction: str,
+    labels: list[float],
+    horizon: int | None,
+) -> list[torch.Tensor]:
+    """The student's ``(D,)`` embedding of each step, given the context a memory fed by ``labels`` holds then."""
+    bank, out = MemoryBank(horizon), []
+    for observation, step, label in zip(observations, steps, labels, strict=True):
+        with torch.no_grad():
+            out.append(backbone.embed(observation, instruction, bank.context()).float())
+        entry = MemoryEntry(observation=observation, action=step["action"], feedback=step["feedback"],
+                            step=int(observation.get("env_step", 0)), success=step["valid"])  # fmt: skip
+        update_memory(bank, entry, label > 0.5)
+    return out

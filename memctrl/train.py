@@ -34,6 +34,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
+from torchrl.modules import MLP, ValueOperator
 from tqdm import tqdm
 
 from collectors.expert import ExpertBuffer, collect_expert_episodes
@@ -145,7 +146,8 @@ def collect_expert_chunk(
     env = make_embodied_env(cfg.env, eval_set=subset, split="train")
     data, rows, stats = collect_expert_episodes(
         env, make_expert(cfg, Path(cfg.output_dir), seed=seed), backbone, num_episodes=count, seed=seed,
-        episode_offset=i * cfg.expert.episodes_per_subset + first, subset_id=i, progress=cfg.progress,
+        episode_offset=i * cfg.expert.episodes_per_subset + first, subset_id=i, horizon=cfg.memory.horizon,
+        progress=cfg.progress,
     )  # fmt: skip
     save_checkpoint(path, {"data": data.to_dict(), "rows": rows, "stats": stats, "subset": subset})
 
@@ -157,7 +159,7 @@ def run_offline(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) -
         rules.append("hindsight" if cfg.expert.labels == "paper" else "paper")
     heads = {}
     for rule in rules:
-        name = "offline" if rule == cfg.expert.labels else f"offline_{rule}"
+        name = _offline_name(cfg, rule)
         buffer = ExpertBuffer.load(output_dir / "expert", batch_size=cfg.offline.batch_size,
                                    label_key=f"label_{rule}", seed=cfg.seed, in_memory=True)  # fmt: skip
         buffer.balance()
@@ -184,22 +186,29 @@ def run_offline(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) -
 
 def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) -> MemoryHead:
     """Train μ_RL with REINFORCE on complete episodes from torchrl's ``Collector``."""
-    if cfg.online.init == "offline":
-        head = MemoryHead.from_pretrained(output_dir / "heads" / "offline")
+    if cfg.online.init != "scratch":  # "offline" is head_offline; "paper" / "hindsight" the head of that rule
+        rule = cfg.expert.labels if cfg.online.init == "offline" else cfg.online.init
+        head = MemoryHead.from_pretrained(output_dir / "heads" / _offline_name(cfg, rule))
         head.check_backbone(backbone.embedding_dim)
     else:
         head = MemoryHead(backbone.embedding_dim, hidden_dim=cfg.offline.hidden_dim)
     actor = make_memory_actor(head)
+    critic = None
+    if cfg.online.baseline == "value":  # V(e_t), the same shape as μ: a 3-layer MLP on the embedding
+        hidden = cfg.offline.hidden_dim
+        critic = ValueOperator(MLP(in_features=backbone.embedding_dim, out_features=1, num_cells=[hidden, hidden]),
+                               in_keys=["embedding"])  # fmt: skip
     loss_module = MemoryReinforceLoss(
         actor,
         gamma=cfg.online.gamma,
         baseline=cfg.online.baseline,
+        critic_network=critic,
         normalize_advantage=cfg.online.normalize_advantage,
         entropy_coeff=cfg.online.entropy_coeff,
     )
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.online.lr)
     checkpoint = output_dir / "checkpoints" / "online.pt"
-    first = _resume(checkpoint, "online", head, optimizer)
+    first = _resume(checkpoint, "online", head, optimizer, critic=critic)
     # A resumed run draws fresh episodes: the env's episode order is seeded by the iteration it starts at.
     seed = cfg.seed + first
     if cfg.collector.num_workers > 1 or cfg.collector.backend == "ray":
@@ -217,7 +226,7 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
             if iteration >= cfg.online.iterations:
                 break
             out = loss_module(batch)
-            loss = out["loss_actor"] + out["loss_entropy"]
+            loss = out["loss_actor"] + out["loss_entropy"] + out.get("loss_value", 0.0)
             _check_finite(loss, "online", iteration, checkpoint)
             optimizer.zero_grad()
             loss.backward()
@@ -239,7 +248,7 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
             )
             bar.update(1)
             if (iteration + 1) % cfg.checkpoint.online_every == 0:
-                _save(checkpoint, head, optimizer, iteration + 1)
+                _save(checkpoint, head, optimizer, iteration + 1, critic=critic)
         bar.close()
     finally:
         shutdown_collector(collector)
@@ -250,26 +259,35 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
 
 
 def _save(path: Path, head: MemoryHead, optimizer: torch.optim.Optimizer, step: int,
-          generator: torch.Generator | None = None) -> None:  # fmt: skip
+          generator: torch.Generator | None = None, critic: torch.nn.Module | None = None) -> None:  # fmt: skip
     state = {"head": head.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
              "torch_rng": torch.get_rng_state()}  # fmt: skip
     if generator is not None:
         state["sampler_rng"] = generator.get_state()
+    if critic is not None:
+        state["critic"] = critic.state_dict()
     save_checkpoint(path, state)
 
 
 def _resume(path: Path, stage: str, head: MemoryHead, optimizer: torch.optim.Optimizer,
-            generator: torch.Generator | None = None) -> int:  # fmt: skip
+            generator: torch.Generator | None = None, critic: torch.nn.Module | None = None) -> int:  # fmt: skip
     """Restore a stage's checkpoint if there is one; returns the step to continue from."""
     if not path.is_file():
         return 0
     state = load_checkpoint(path, stage)
     head.load_state_dict(state["head"])
+    if critic is not None:
+        critic.load_state_dict(state["critic"])
     optimizer.load_state_dict(state["optimizer"])
     torch.set_rng_state(state["torch_rng"])
     if generator is not None:
         generator.set_state(state["sampler_rng"])
     return int(state["step"])
+
+
+def _offline_name(cfg: DictConfig, rule: str) -> str:
+    """The heads/ directory of the offline head trained on ``rule``'s labels."""
+    return "offline" if rule == cfg.expert.labels else f"offline_{rule}"
 
 
 def _check_finite(loss: torch.Tensor, stage: str, step: int, checkpoint: Path) -> None:

@@ -44,12 +44,13 @@ class EchoBackbone:
     """Embeds an observation as its step number; acts with skill ``len(context) % n`` (so memory changes acts)."""
 
     embedding_dim = 8
+    embeds_context = False
 
     def __init__(self, invalid: bool = False) -> None:
         self.invalid = invalid
         self.calls = 0
 
-    def embed(self, observation, instruction):
+    def embed(self, observation, instruction, context=()):
         return torch.full((self.embedding_dim,), float(observation["env_step"]))
 
     def act(self, observation, instruction, context, action_names):

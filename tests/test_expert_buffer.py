@@ -33,6 +33,39 @@ def test_hindsight_labels_mark_first_sightings_of_what_is_needed_and_progress():
     assert hindsight == [1.0, 0.0, 1.0, 1.0, 0.0]
 
 
+def test_hindsight_labels_see_only_the_context_the_labels_built_and_keep_unseen_changes():
+    steps = [
+        _step(["red ball"], "turn left", True),  # kept: the instruction names the ball
+        _step(["grey door"], "go through the grey door", True),  # kept: passing a door leaves no trace in view
+        _step(["blue key"], "put down the object in hand", False),  # an invalid put-down changed nothing
+        _step(["red ball"], "turn left", True),  # the ball's entry is still within the horizon of 2
+        _step(["blue key"], "put down the object in hand", True),  # kept: the ball's entry leaves the horizon
+        _step(["red ball"], "navigate to the red ball", True),  # so the ball is new to memory again
+    ]
+    _, hindsight = label_episode(steps, success=True, instruction="go to the red ball", horizon=2)
+    assert hindsight == [1.0, 1.0, 0.0, 0.0, 1.0, 1.0]
+    _, unlimited = label_episode(steps, success=True, instruction="go to the red ball")
+    assert unlimited == [1.0, 1.0, 0.0, 0.0, 1.0, 0.0]
+
+
+def test_planner_embeddings_are_taken_with_the_context_each_rule_builds():
+    from memctrl.backbones.planner import PlannerBackbone
+    from memctrl.envs import BabyAIEBEnv
+    from memctrl.envs.oracle import OracleExpert
+
+    env = BabyAIEBEnv("base", render=False)
+    backbone = PlannerBackbone()
+    data, rows, _ = collect_expert_episodes(
+        env, FallibleExpert(OracleExpert(), p_random=0.5, seed=1), backbone, num_episodes=4, seed=1, horizon=3
+    )
+    differ = data["label_paper"] != data["label_hindsight"]
+    assert differ.any(), "the two rules disagree somewhere, so their contexts differ"
+    assert not torch.allclose(data["embedding_paper"], data["embedding_hindsight"])
+    # Step 0 of every episode has an empty context under both rules: the same embedding.
+    first = data["step"].squeeze(-1) == 0
+    torch.testing.assert_close(data["embedding_paper"][first], data["embedding_hindsight"][first])
+
+
 def test_fallible_expert_replaces_actions_at_the_configured_rate():
     class Always:
         def reset(self, env): ...
@@ -72,7 +105,9 @@ def test_collection_embeds_with_the_student_and_labels_every_step(tmp_path):
     buffer, data, stats = _collect(tmp_path)
     assert len(buffer) == 3 + 4 + 5 + 3 + 4
     assert stats["success"] == pytest.approx(3 / 5)
-    assert data["embedding"].shape == (19, 8)
+    assert data["embedding_paper"].shape == data["embedding_hindsight"].shape == (19, 8)
+    # EchoBackbone's embedding ignores the context, so both rules share one computation.
+    torch.testing.assert_close(data["embedding_paper"], data["embedding_hindsight"])
     # Episodes 1 and 3 failed on an invalid last step: those steps are the paper rule's only negatives.
     negatives = data["label_paper"].squeeze(-1) == 0
     assert data["episode_id"][negatives].unique().tolist() == [1, 3]
@@ -88,11 +123,13 @@ def test_buffer_balances_classes_and_survives_a_reload(tmp_path):
     assert abs(draws.mean().item() - 0.5) < 0.05
     buffer.save()
     loaded = ExpertBuffer.load(tmp_path / "expert", batch_size=400)
-    torch.testing.assert_close(loaded.storage[: len(loaded)]["embedding"], data["embedding"])
+    torch.testing.assert_close(loaded.storage[: len(loaded)]["embedding_paper"], data["embedding_paper"])
     loaded.balance()
     assert abs(torch.cat([loaded.sample()["label"] for _ in range(10)]).mean().item() - 0.5) < 0.05
     in_memory = ExpertBuffer.load(tmp_path / "expert", batch_size=400, in_memory=True)
-    torch.testing.assert_close(in_memory.storage[: len(in_memory)]["embedding"], data["embedding"])
+    torch.testing.assert_close(in_memory.storage[: len(in_memory)]["embedding_paper"], data["embedding_paper"])
+    batch = in_memory.sample()
+    torch.testing.assert_close(batch["embedding"], batch["embedding_paper"])  # the label rule's column
 
 
 def test_single_class_buffer_says_what_to_change(tmp_path):

@@ -80,3 +80,33 @@ def test_reseed_replays_the_same_imperfections(env):
     first = [backbone.act(obs, instruction, [], skills) for _ in range(20)]
     backbone.reseed(7)
     assert [backbone.act(obs, instruction, [], skills) for _ in range(20)] == first
+
+
+def test_encoder_reads_the_context_like_a_prompt_final_hidden_state(env):
+    from memctrl.backbones.encoder import N_CONTEXT_FEATURES
+    from memctrl.memory import MemoryEntry
+
+    enc = ObservationEncoder()
+    obs, instruction = env.last_observation, env.episode_language_instruction
+    names = [o["name"] for o in obs["objects"]]
+    assert names, "the fixture's first observation shows objects"
+    kept = MemoryEntry(observation=obs, action="turn left", feedback="", step=obs["env_step"])
+    alone, remembered = enc.features(obs, instruction), enc.features(obs, instruction, [kept])
+    block = slice(-N_CONTEXT_FEATURES, None)
+    # Empty context: nothing remembered, everything in view is new to memory.
+    assert alone[block][:24].sum() == 0 and alone[block][24:48].sum() == len(set(names) & _pairs(names))
+    # The same view in context: all of it remembered, none of it new; fullness and the kept start view show.
+    assert remembered[block][24:48].sum() == 0 and remembered[block][:24].sum() == alone[block][24:48].sum()
+    assert remembered[block][48] == pytest.approx(1 / 8) and remembered[block][49] == float(obs["env_step"] == 0)
+    # Everything before the context block is the (O_c, I) part, unchanged by the context.
+    assert (alone[: -N_CONTEXT_FEATURES] == remembered[: -N_CONTEXT_FEATURES]).all()
+    backbone = PlannerBackbone()
+    assert backbone.embeds_context
+    _, embeddings = backbone.act_and_embed([obs], [instruction], [[kept]], [env.language_skill_set])
+    torch.testing.assert_close(embeddings[0], backbone.embed(obs, instruction, [kept]))
+
+
+def _pairs(names):
+    from memctrl.backbones.encoder import COLORS, TYPES
+
+    return {n for n in names if n.split()[0] in COLORS and n.split()[1] in TYPES}

@@ -162,7 +162,8 @@ def test_parallel_expert_and_eval_workers_reproduce_one_process(toy_run, tmp_pat
     one = torch.load(out / "expert" / "chunks" / "04_0000.pt", weights_only=True)
     two = torch.load(tmp_path / "expert" / "chunks" / "04_0000.pt", weights_only=True)
     assert one["rows"] == two["rows"]
-    torch.testing.assert_close(one["data"]["embedding"], two["data"]["embedding"])
+    for key in ("embedding_paper", "embedding_hindsight"):
+        torch.testing.assert_close(one["data"][key], two["data"][key])
     for method in (
         "none",
         "complete",

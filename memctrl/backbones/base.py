@@ -25,12 +25,17 @@ class Backbone(Protocol):
 
     Attributes:
         embedding_dim: D, the size of the embedding the memory head reads.
+        embeds_context: whether the embedding reads the context ``c`` as well as ``(O_c, I)``.
     """
 
     embedding_dim: int
+    embeds_context: bool
 
-    def embed(self, observation: dict[str, Any], instruction: str) -> torch.Tensor:
-        """The ``(D,)`` embedding of one observation under one instruction."""
+    def embed(
+        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry] = ()
+    ) -> torch.Tensor:
+        """The ``(D,)`` embedding of one observation under one instruction, given the memory context (which a
+        backbone whose ``embeds_context`` is false ignores)."""
         ...
 
     def act(

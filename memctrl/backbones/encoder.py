@@ -1,13 +1,17 @@
 """A frozen, deterministic encoder of an observation and an instruction: the CPU planner's "embedding".
 
-It stands in for an MLLM's pooled hidden state so that μ can be trained on a CPU. Features (264 of them):
+It stands in for an MLLM's pooled hidden state so that μ can be trained on a CPU. Like the hidden state at the
+end of an MLLM's prompt, which has read the observation, the instruction and the memory context, it describes
+(O_c, I, c). Features (314 of them):
 
 - the view: how close each visible (colour, type) object is (1 / (1 + distance)), which one is right ahead,
   door states, and a histogram of the 7×7 symbolic grid;
 - what the agent carries;
 - the instruction: the (colour, type) pairs, lone types and lone colours it mentions, plus a hashed word bag;
 - the description: a hashed word bag;
-- whether this is the episode's first observation.
+- whether this is the episode's first observation;
+- the context: which (colour, type) objects its observations show, which objects in view it does not show (new
+  to memory), how full it is (entries / 8, capped at 1) and whether it holds the starting view.
 
 The feature vector is zero-padded to ``embedding_dim`` and rotated by a fixed random orthogonal matrix (seeded),
 so the embedding is dense like a real model's while losing nothing: an MLP can learn whatever the features hold.
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import re
 import zlib
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -29,7 +34,9 @@ N_GRID_TYPES = 11  # minigrid.core.constants.OBJECT_TO_IDX
 HASH_BUCKETS = 64
 _PAIR = re.compile(r"\b(" + "|".join(COLORS) + r") (" + "|".join(TYPES) + r")s?\b")
 _WORD = re.compile(r"[a-z]+")
-N_FEATURES = 24 + 24 + 18 + 24 + 24 + 4 + 6 + HASH_BUCKETS + HASH_BUCKETS + N_GRID_TYPES + 1
+N_CONTEXT_FEATURES = 24 + 24 + 1 + 1
+N_FEATURES = 24 + 24 + 18 + 24 + 24 + 4 + 6 + HASH_BUCKETS + HASH_BUCKETS + N_GRID_TYPES + 1 + N_CONTEXT_FEATURES
+FULL_CONTEXT = 8  # entries at which the fullness feature saturates
 
 
 def _pair_index(color: str, kind: str) -> int:
@@ -44,7 +51,7 @@ def _hash_bag(text: str) -> np.ndarray:
 
 
 class ObservationEncoder:
-    """``(observation, instruction) -> (D,)`` float tensor; frozen (no parameters), deterministic.
+    """``(observation, instruction, context) -> (D,)`` float tensor; frozen (no parameters), deterministic.
 
     Args:
         embedding_dim: D; at least the number of features (264).
@@ -64,8 +71,10 @@ class ObservationEncoder:
         self._rotation = q.astype(np.float32)  # (D, D), orthogonal
         self._instruction_cache: dict[str, np.ndarray] = {}
 
-    def features(self, observation: dict[str, Any], instruction: str) -> np.ndarray:
-        """The unrotated ``(N_FEATURES,)`` feature vector."""
+    def features(
+        self, observation: dict[str, Any], instruction: str, context: Sequence[Any] = ()
+    ) -> np.ndarray:
+        """The unrotated ``(N_FEATURES,)`` feature vector; ``context`` holds ``MemoryEntry`` s, oldest first."""
         view = np.zeros(24, dtype=np.float32)
         ahead = np.zeros(24, dtype=np.float32)
         doors = np.zeros((len(COLORS), len(DOOR_STATES)), dtype=np.float32)
@@ -95,6 +104,7 @@ class ObservationEncoder:
                 _hash_bag(observation.get("description", "")),
                 grid,
                 first,
+                _context_features(view, context),
             ]
         )
 
@@ -114,7 +124,24 @@ class ObservationEncoder:
             self._instruction_cache[instruction] = out
         return out
 
-    def __call__(self, observation: dict[str, Any], instruction: str) -> torch.Tensor:
+    def __call__(
+        self, observation: dict[str, Any], instruction: str, context: Sequence[Any] = ()
+    ) -> torch.Tensor:
         padded = np.zeros(self.embedding_dim, dtype=np.float32)
-        padded[:N_FEATURES] = self.features(observation, instruction)
+        padded[:N_FEATURES] = self.features(observation, instruction, context)
         return torch.from_numpy(self._rotation @ padded)  # (D,)
+
+
+def _context_features(view: np.ndarray, context: Sequence[Any]) -> np.ndarray:
+    """(50,): objects the context shows, objects in view it does not show, its fullness, the start view in it."""
+    remembered = np.zeros(24, dtype=np.float32)
+    start_kept = 0.0
+    for entry in context:
+        obs = entry.observation
+        start_kept = max(start_kept, float(obs.get("env_step", 1) == 0))
+        for obj in obs.get("objects", ()):
+            if obj["color"] in COLORS and obj["type"] in TYPES:
+                remembered[_pair_index(obj["color"], obj["type"])] = 1.0
+    new = ((view > 0) & (remembered == 0)).astype(np.float32)
+    fullness = min(1.0, len(context) / FULL_CONTEXT)
+    return np.concatenate([remembered, new, np.array([fullness, start_kept], dtype=np.float32)])

@@ -128,6 +128,7 @@ class HFBackbone:
         _check_image_text_to_text(model, config, trust_remote_code)
         text_config = config.get_text_config()
         self.embedding_dim: int = text_config.hidden_size
+        self.embeds_context = False  # μ reads the pooled prompt prefix, which precedes the context
         num_states = text_config.num_hidden_layers + 1
         if not -num_states <= embedding_layer < num_states:
             raise ValueError(
@@ -182,8 +183,12 @@ class HFBackbone:
 
     # --- the Backbone protocol -------------------------------------------------------------------------------
 
-    def embed(self, observation: dict[str, Any], instruction: str) -> torch.Tensor:
-        """The ``(D,)`` embedding of one observation under one instruction (one prefill, no generation)."""
+    def embed(
+        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry] = ()
+    ) -> torch.Tensor:
+        """The ``(D,)`` embedding of one observation under one instruction (one prefill, no generation). It is
+        pooled over the prompt's prefix (header and current image), which precedes the context, so ``context``
+        does not change it (``embeds_context`` is false)."""
         return self.embed_batch([observation], [instruction])[0]
 
     def embed_batch(

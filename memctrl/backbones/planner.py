@@ -48,9 +48,12 @@ class PlannerBackbone:
         )
         self.encoder = ObservationEncoder(embedding_dim, seed=seed)
         self.embedding_dim = embedding_dim
+        self.embeds_context = True  # the encoder summarises (O_c, I, c), as a prompt-final hidden state does
 
-    def embed(self, observation: dict[str, Any], instruction: str) -> torch.Tensor:
-        return self.encoder(observation, instruction)
+    def embed(
+        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry] = ()
+    ) -> torch.Tensor:
+        return self.encoder(observation, instruction, context)
 
     def act(
         self,
@@ -73,7 +76,9 @@ class PlannerBackbone:
             self.act(o, i, c, a)
             for o, i, c, a in zip(observations, instructions, contexts, action_names, strict=True)
         ]
-        embeddings = torch.stack([self.embed(o, i) for o, i in zip(observations, instructions, strict=True)])
+        embeddings = torch.stack(
+            [self.embed(o, i, c) for o, i, c in zip(observations, instructions, contexts, strict=True)]
+        )
         return responses, embeddings  # (B,), (B, D)
 
     def should_keep(
