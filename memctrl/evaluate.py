@@ -56,6 +56,13 @@ def evaluate_gate(
             ask_agent_keep=ask_agent_keep,
             num_envs=min(cfg.eval.num_envs, num_episodes),
         )
+        available = int(env.envs[0].number_of_episodes)
+        if num_episodes > available:
+            env.close()
+            raise ValueError(
+                f"eval.episodes={num_episodes} but the {subset!r} eval split holds {available} episodes; "
+                f"choose eval.episodes in [1, {available}]"
+            )
         subset_dir = None if results_dir is None else results_dir / subset / "results"
         records.extend(_play(env, gate, subset, num_episodes, desc=f"{desc}/{subset}", progress=cfg.progress,
                              results_dir=subset_dir))  # fmt: skip

@@ -31,7 +31,9 @@ def _choice(value: Any, valid: tuple, name: str) -> None:
 
 def validate_config(cfg: DictConfig) -> None:
     """Fail at start-up, naming the valid choices, on any unknown choice or impossible value."""
+    from losses.reinforce import BASELINES
     from memctrl.envs import SUBSETS
+    from memctrl.envs.babyai_eb import EVAL_EPISODES
 
     _choice(cfg.stage, STAGES, "stage")
     _choice(cfg.env.kind, ENV_KINDS, "env.kind")
@@ -39,8 +41,13 @@ def validate_config(cfg: DictConfig) -> None:
     _choice(cfg.expert.kind, EXPERT_KINDS, "expert.kind")
     _choice(cfg.expert.labels, LABELS, "expert.labels")
     _choice(cfg.logger.backend, LOGGER_BACKENDS, "logger.backend")
-    _choice(cfg.online.baseline, ("mean", "none"), "online.baseline")
-    _choice(cfg.online.init, ("scratch", "offline"), "online.init")
+    _choice(cfg.online.baseline, BASELINES, "online.baseline")
+    _choice(cfg.online.init, ("scratch", "offline", "paper", "hindsight"), "online.init")
+    if cfg.online.init in LABELS and cfg.online.init != cfg.expert.labels and not cfg.offline.compare_labels:
+        raise ValueError(
+            f"online.init={cfg.online.init} starts from the head trained on {cfg.online.init} labels, which only "
+            f"offline.compare_labels=true trains when expert.labels={cfg.expert.labels}; set one of them"
+        )
     _choice(cfg.collector.backend, ("local", "ray"), "collector.backend")
     if cfg.collector.backend == "ray" and cfg.collector.num_workers > 1 and cfg.collector.sync:
         raise ValueError("collector.backend=ray with collector.num_workers > 1 needs collector.sync=false")
@@ -51,6 +58,11 @@ def validate_config(cfg: DictConfig) -> None:
         _choice(subset, SUBSETS, "subsets[...]")
     for method in cfg.eval.methods:
         _choice(method, METHODS, "eval.methods[...]")
+    if cfg.env.kind == "babyai_eb" and not 1 <= cfg.eval.episodes <= EVAL_EPISODES:
+        raise ValueError(
+            f"eval.episodes={cfg.eval.episodes}: each BabyAI-EB eval split holds {EVAL_EPISODES} episodes; "
+            f"choose eval.episodes in [1, {EVAL_EPISODES}]"
+        )
     for h in [cfg.memory.horizon, *cfg.eval.horizons]:
         if h is not None and (not isinstance(h, int) or h < 1):
             raise ValueError(f"a horizon must be a positive int or null (unlimited), got {h!r}")

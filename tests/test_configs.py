@@ -50,8 +50,12 @@ def test_every_recipe_composes_over_the_default(recipe):
         ("memory.horizon=0", "a horizon must be a positive int or null"),
         ("expert.p_random=1.5", "expert.p_random must lie in \\[0, 1\\]"),
         ("backbone.kind=hf", "backbone.kind=hf needs backbone.model"),
+        ("eval.episodes=51", "eval.episodes=51: each BabyAI-EB eval split holds 50 episodes; .*\\[1, 50\\]"),
+        ("online.init=warm", "online.init='warm' is not valid; choose one of \\['scratch', 'offline'"),
+        ("online.init=hindsight offline.compare_labels=false", "online.init=hindsight starts from the head"),
     ],
 )
 def test_bad_values_fail_naming_the_valid_choices(override, message):
     with pytest.raises(ValueError, match=message):
-        validate_config(_compose("default", [override]))
+        validate_config(_compose("default", override.split()))
+

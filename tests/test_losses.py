@@ -98,3 +98,27 @@ def test_bad_options_name_the_valid_ones():
         MemoryReinforceLoss(make_memory_actor(MemoryHead(6)), baseline="critic")
     with pytest.raises(ValueError, match="class_weight must be one of"):
         MemoryBCELoss(make_memory_actor(MemoryHead(6)), class_weight="auto")
+
+
+def test_value_baseline_fits_a_critic_and_credits_decisions_against_it():
+    from torchrl.modules import MLP, ValueOperator
+
+    critic = ValueOperator(MLP(in_features=6, out_features=1, num_cells=[16]), in_keys=["embedding"])
+    loss = MemoryReinforceLoss(make_memory_actor(MemoryHead(6)), gamma=1.0, baseline="value",
+                               critic_network=critic, normalize_advantage=False)  # fmt: skip
+    td = _episodes([[1.0, 0.0], [2.0]])
+    out = loss(td)
+    value = critic(td.select("embedding"))["state_value"]
+    torch.testing.assert_close(out["loss_value"], (value - td["return"]).pow(2).mean())
+    optim = torch.optim.Adam(critic.parameters(), lr=1e-2)
+    for _ in range(300):  # the critic learns the returns of these states
+        optim.zero_grad()
+        loss(td)["loss_value"].backward()
+        optim.step()
+    assert loss(td)["loss_value"].item() < 1e-3
+    # With V(e) = G the advantage vanishes: no actor gradient.
+    loss.actor_network.zero_grad()
+    loss(td)["loss_actor"].backward()
+    assert all(g.abs().max() < 0.05 for g in _grads(loss.actor_network))
+    with pytest.raises(ValueError, match="baseline='value' needs a critic_network"):
+        MemoryReinforceLoss(make_memory_actor(MemoryHead(6)), baseline="value")
