@@ -25,7 +25,8 @@ backbone:
   embedding_dim: 320                  # D of the planner's frozen encoder (>= its 264 features)
   p_random_action: 0.1                # planner imperfection: chance per step of a random skill
   p_hallucinate: 0.1                  # planner imperfection: chance per step of navigating to an unseen object
-  p_distract: 0.0                     # planner imperfection: added random-skill chance per irrelevant context entry
+  p_distract: 0.06                    # planner imperfection: added random-skill chance per context entry showing
+                                      # nothing the instruction names (capped at 0.5): context length hurts
   seed: 0
   # hf only (see configs/recipes/): a hub id or a local directory, and how to run it
   model: null
@@ -40,7 +41,7 @@ backbone:
   context_images: 0                   # images of the last k kept observations added to the prompt
 
 memory:
-  horizon: 3                          # entries handed to the agent (the paper's token horizon h); null = unlimited
+  horizon: 8                          # entries handed to the agent (the paper's token horizon h); null = unlimited
 
 reward:
   success_weight: 1.0                 # weight of r (task success) in R = r + 1[a valid]
@@ -73,11 +74,11 @@ online:
   episodes_per_batch: 32              # complete episodes per batch
   lr: 3.0e-3
   gamma: 0.95                         # discount of the Monte-Carlo return
-  baseline: mean                      # mean | none
+  baseline: mean                      # mean (batch mean) | value (a critic V(e) fitted to the returns) | none
   normalize_advantage: true
   entropy_coeff: 0.01
   grad_clip: 1.0                      # max grad norm
-  init: scratch                       # scratch | offline (start from head_offline)
+  init: scratch                       # scratch | offline (head_offline) | paper | hindsight (that rule's head)
 
 collector:
   num_workers: 1                      # processes collecting online episodes (torchrl MultiSyncCollector when > 1)
