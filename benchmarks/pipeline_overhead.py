@@ -12,6 +12,8 @@ steps as the collector took (``collector._frames``: the yielded episodes plus th
 pipeline adds is the rest: TensorDict outputs and specs, the gate's forward, ``max_similarity``, the reward,
 the ``description`` strings, step-and-maybe-reset, and the collector's assembly of complete episodes.
 
+The pipeline is measured as online training runs it: without the ``description`` text unless
+``collector.text_observation`` is set (one more line measures the other setting, to show what the text costs).
 Measured at the default config's ``env.num_envs`` (8 sub-episodes over the five subsets, what training runs)
 and at 1 sub-episode (the worst case: torchrl's per-step cost is paid for one skill step), with the
 ``complete`` gate (contexts match exactly) and with μ (a ``MemoryHead`` actor, sampled; the bare loop samples
@@ -161,12 +163,14 @@ def episodes_of(batch: TensorDictBase) -> list[tuple[int, int]]:
 
 
 def pipeline(
-    cfg: DictConfig, num_envs: int, policy: object, batches: int, profile: cProfile.Profile | None = None
-) -> tuple[float, float, float, int, list[tuple[int, int]]]:
+    cfg: DictConfig, num_envs: int, policy: object, batches: int, text: bool,
+    profile: cProfile.Profile | None = None,
+) -> tuple[float, float, float, int, list[tuple[int, int]]]:  # fmt: skip
     """Wall and CPU seconds to collect ``batches`` batches of ``online.episodes_per_batch`` complete episodes,
     the collector's construction (wall seconds, not in the first two), the env frames it took, and the
     episodes yielded."""
-    env = MemoryControlEnv.from_config(cfg, eval_set=list(cfg.subsets), split="train", num_envs=num_envs)
+    env = MemoryControlEnv.from_config(cfg, eval_set=list(cfg.subsets), split="train", num_envs=num_envs,
+                                       text_observation=text)  # fmt: skip
     played: list[tuple[int, int]] = []
     construction = time.perf_counter()
     collector = make_online_collector(
@@ -189,12 +193,12 @@ def pipeline(
     return wall, cpu, construction, collector._frames, played
 
 
-def compare(cfg: DictConfig, num_envs: int, gate: str, batches: int, seed: int) -> dict[str, float]:
+def compare(cfg: DictConfig, num_envs: int, gate: str, batches: int, seed: int, text: bool) -> dict[str, float]:
     """One repeat: the pipeline, then the bare loop for as many env steps; both from the same seeds."""
     torch.manual_seed(seed)
     policy, keep = make_policy(cfg, gate)
     state = torch.get_rng_state()
-    wall, cpu, construction, frames, played = pipeline(cfg, num_envs, policy, batches)
+    wall, cpu, construction, frames, played = pipeline(cfg, num_envs, policy, batches, text)
     torch.set_rng_state(state)  # μ's draws: the same random numbers in the bare loop
     bare_wall, bare_cpu, completed = bare_loop(cfg, num_envs, frames // num_envs, keep)
     same = not Counter(played) - Counter(completed)
@@ -202,10 +206,10 @@ def compare(cfg: DictConfig, num_envs: int, gate: str, batches: int, seed: int) 
             "cpu": frames / cpu, "bare_wall": frames / bare_wall, "bare_cpu": frames / bare_cpu}  # fmt: skip
 
 
-def print_profile(cfg: DictConfig, num_envs: int, batches: int) -> None:
+def print_profile(cfg: DictConfig, num_envs: int, batches: int, text: bool) -> None:
     """cProfile the pipeline with the complete gate; its time grouped by PROFILE_GROUPS."""
     profile = cProfile.Profile()
-    _, _, _, frames, _ = pipeline(cfg, num_envs, make_gate("complete"), batches, profile=profile)
+    _, _, _, frames, _ = pipeline(cfg, num_envs, make_gate("complete"), batches, text, profile=profile)
     stats = pstats.Stats(profile).stats
     groups: Counter[str] = Counter()
 
@@ -221,7 +225,7 @@ def print_profile(cfg: DictConfig, num_envs: int, batches: int) -> None:
             groups[group(filename)] += own
     total = sum(groups.values())
     print(
-        f"profile: num_envs={num_envs}, complete gate, {frames} skill steps, "
+        f"profile: num_envs={num_envs}, complete gate, text={text}, {frames} skill steps, "
         f"{1e3 * total / frames:.3f} ms per skill step under cProfile"
     )
     for name, seconds in groups.most_common():
@@ -241,28 +245,30 @@ def main() -> None:
     torch.set_num_threads(cfg.torch_threads)  # as memctrl.train does
     median = statistics.median
     headline = None
-    for num_envs in (cfg.env.num_envs, 1):
-        for gate in GATES:
-            runs = [compare(cfg, num_envs, gate, args.batches, seed=r) for r in range(args.repeats)]
-            if not all(run["same"] for run in runs):
-                raise RuntimeError(
-                    f"num_envs={num_envs}, {gate}: the bare loop played other episodes than the pipeline"
-                )
-            keys = ("steps", "wall", "cpu", "bare_wall", "bare_cpu", "construction")
-            m = {key: median(run[key] for run in runs) for key in keys}
-            ratio_cpu = median(run["bare_cpu"] / run["cpu"] for run in runs)
-            ratio_wall = median(run["bare_wall"] / run["wall"] for run in runs)
-            print(f"num_envs={num_envs:<2d} gate={gate:8s} steps/run={m['steps']:.0f}  "
-                  f"bare {m['bare_wall']:4.0f}/s wall {m['bare_cpu']:4.0f}/s cpu  "
-                  f"pipeline {m['wall']:4.0f}/s wall {m['cpu']:4.0f}/s cpu  "
-                  f"bare/pipeline {ratio_wall:.2f} wall {ratio_cpu:.2f} cpu  "
-                  f"(collector construction {m['construction']:.2f} s, not timed)", flush=True)  # fmt: skip
-            if num_envs == cfg.env.num_envs and gate == "complete":
-                headline = ratio_cpu
+    train_text = bool(cfg.collector.text_observation)  # what online training carries
+    variants = [(n, gate, train_text) for n in (cfg.env.num_envs, 1) for gate in GATES]
+    variants.append((cfg.env.num_envs, "complete", not train_text))  # what the description text costs
+    for num_envs, gate, text in variants:
+        runs = [compare(cfg, num_envs, gate, args.batches, seed=r, text=text) for r in range(args.repeats)]
+        if not all(run["same"] for run in runs):
+            raise RuntimeError(
+                f"num_envs={num_envs}, {gate}: the bare loop played other episodes than the pipeline"
+            )
+        keys = ("steps", "wall", "cpu", "bare_wall", "bare_cpu", "construction")
+        m = {key: median(run[key] for run in runs) for key in keys}
+        ratio_cpu = median(run["bare_cpu"] / run["cpu"] for run in runs)
+        ratio_wall = median(run["bare_wall"] / run["wall"] for run in runs)
+        print(f"num_envs={num_envs:<2d} gate={gate:8s} text={text!s:5s} steps/run={m['steps']:.0f}  "
+              f"bare {m['bare_wall']:4.0f}/s wall {m['bare_cpu']:4.0f}/s cpu  "
+              f"pipeline {m['wall']:4.0f}/s wall {m['cpu']:4.0f}/s cpu  "
+              f"bare/pipeline {ratio_wall:.2f} wall {ratio_cpu:.2f} cpu  "
+              f"(collector construction {m['construction']:.2f} s, not timed)", flush=True)  # fmt: skip
+        if num_envs == cfg.env.num_envs and gate == "complete" and text == train_text:
+            headline = ratio_cpu
     print("same_episodes: True (every pipeline episode was played identically by the bare loop)")
     if args.profile:
         for num_envs in (cfg.env.num_envs, 1):
-            print_profile(cfg, num_envs, args.batches)
+            print_profile(cfg, num_envs, args.batches, train_text)
     print(f"pipeline_overhead_ratio: {headline:.3f}")
 
 

@@ -84,6 +84,8 @@ collector:
   num_workers: 1                      # processes collecting online episodes (torchrl MultiSyncCollector when > 1)
   sync: true                          # MultiSyncCollector (true) or MultiAsyncCollector (false)
   backend: local                      # local | ray (torchrl's RayCollector; pip install -e '.[ray]')
+  text_observation: false             # online batches also carry each observation's description (non-tensor);
+                                      # nothing learns from it, and it costs ~1/4 of the pipeline's CPU time
 
 eval:
   methods: [none, complete, simple, head_offline, head_rl, random_offline, random_rl, novelty]

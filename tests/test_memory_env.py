@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
@@ -17,6 +18,17 @@ def _env(batch: int = 3, **kwargs) -> MemoryControlEnv:
 
 def test_passes_torchrl_check_env_specs():
     check_env_specs(_env(ask_agent_keep=True))
+
+
+def test_description_text_is_carried_unless_turned_off():
+    with_text = _env().rollout(3)
+    texts = with_text["description"]  # (B, T) nested lists of str
+    assert len(texts) == 3 and all(len(row) == 3 and all(isinstance(t, str) for t in row) for row in texts)
+    env = _env(text_observation=False)
+    check_env_specs(env)
+    without = env.rollout(3)
+    assert "description" not in without.keys() and "description" not in env.observation_spec.keys()
+    torch.testing.assert_close(without["embedding"], with_text["embedding"])  # the same episodes otherwise
 
 
 def test_paper_reward_is_success_plus_valid_with_weights():
@@ -101,3 +113,13 @@ def test_gates_read_the_observation():
     assert novelty.tolist() == [1.0, 1.0, 0.0, 0.0]
     big = TensorDict(embedding=torch.zeros(4000, 8), batch_size=[4000])
     assert abs(make_gate("random", keep_rate=0.3)(big)["action"].mean().item() - 0.3) < 0.03
+
+
+def test_max_similarity_is_the_cosine_to_the_closest_kept_entry():
+    env = _env()
+    rollout = env.rollout(3, policy=make_gate("complete"))  # the first episode lasts 3 steps
+    # EchoBackbone embeds step t as the constant vector t: step 0 is zero (cosine 0), later steps are parallel.
+    sims = rollout["max_similarity"][0, :, 0].tolist()
+    assert sims[0] == -1.0 and sims[1] == 0.0 and sims[2] == pytest.approx(1.0)
+    nothing = env.rollout(3, policy=make_gate("none"))
+    assert (nothing["max_similarity"] == -1.0).all()

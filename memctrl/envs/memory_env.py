@@ -69,6 +69,9 @@ class MemoryControlEnv(EnvBase):
         memory_rule: tell the embodied env what the context holds (BabyAI-EB's rule that one can only navigate
             to what one has seen); ``False`` hands it nothing and the rule is off.
         ask_agent_keep: compute ``agent_keep`` (one extra agent call per step; only μ_Simple needs it).
+        text_observation: also carry each observation's ``description`` as non-tensor data. The text costs about
+            a quarter of the pipeline's CPU time with the planner agent (``benchmarks/pipeline_overhead.py``), and
+            nothing learns from it, so online training leaves it out (``collector.text_observation``).
         success_weight, valid_weight, valid_offset: the reward's weights and dense offset (``paper_reward``).
         seed: seeds the random episode order.
 
@@ -89,6 +92,7 @@ class MemoryControlEnv(EnvBase):
         episodes: Literal["sequential", "random"] = "random",
         memory_rule: bool = True,
         ask_agent_keep: bool = False,
+        text_observation: bool = True,
         success_weight: float = 1.0,
         valid_weight: float = 1.0,
         valid_offset: float = 0.0,
@@ -106,6 +110,7 @@ class MemoryControlEnv(EnvBase):
         self.episodes = episodes
         self.memory_rule = memory_rule
         self.ask_agent_keep = ask_agent_keep
+        self.text_observation = text_observation
         self.success_weight = success_weight
         self.valid_weight = valid_weight
         self.valid_offset = valid_offset
@@ -118,6 +123,10 @@ class MemoryControlEnv(EnvBase):
         # (per-row writes into tensors cost more than the planner's whole step); _output packs them.
         self._embedding = torch.zeros(batch, dim)  # (B, D)
         self._max_similarity = [-1.0] * batch
+        # Unit-norm embeddings of every entry each bank holds, (n_k, D), kept in step with update_memory: the
+        # novelty gate's max cosine similarity is then one mat-vec per step instead of a restack of the bank.
+        self._kept_units = [torch.zeros(0, dim) for _ in envs]
+        self._unit = [torch.zeros(dim) for _ in envs]  # the current embedding, unit norm
         self._agent_keep = [0.0] * batch
         self._episode_index = [0] * batch
         self._task_success = [0.0] * batch
@@ -135,9 +144,10 @@ class MemoryControlEnv(EnvBase):
             episode_index=Unbounded((batch, 1), dtype=torch.int64),
             task_success=Unbounded((batch, 1)),
             action_valid=Unbounded((batch, 1)),
-            description=NonTensor(shape=(batch,), example_data=""),
             shape=(batch,),
         )
+        if text_observation:
+            self.observation_spec["description"] = NonTensor(shape=(batch,), example_data="")
         self.action_spec = Binary(n=1, shape=(batch, 1), dtype=torch.float32)
         self.reward_spec = Unbounded((batch, 1))
 
@@ -151,6 +161,7 @@ class MemoryControlEnv(EnvBase):
         split: str | None = None,
         episodes: Literal["sequential", "random"] | None = None,
         ask_agent_keep: bool = False,
+        text_observation: bool = True,
         num_envs: int | None = None,
         seed: int | None = None,
         make_env: Callable[..., Any] | None = None,
@@ -177,6 +188,7 @@ class MemoryControlEnv(EnvBase):
             episodes=episodes or ("sequential" if split == "eval" else "random"),
             memory_rule=cfg.env.memory_rule,
             ask_agent_keep=ask_agent_keep,
+            text_observation=text_observation,
             success_weight=cfg.reward.success_weight,
             valid_weight=cfg.reward.valid_weight,
             valid_offset=cfg.reward.valid_offset,
@@ -194,6 +206,7 @@ class MemoryControlEnv(EnvBase):
             index = self._pick_episode(k)
             self._observations[k] = self.envs[k].reset(episode_index=index)
             self.banks[k].clear()
+            self._kept_units[k] = self._kept_units[k][:0]
             self._infos[k] = []
             self._started[k] = time.perf_counter()
             self._episode_index[k] = index
@@ -226,7 +239,8 @@ class MemoryControlEnv(EnvBase):
                 embedding=self._embedding[k].clone(),
                 success=bool(valid),
             )
-            update_memory(bank, entry, keep[k])
+            if update_memory(bank, entry, keep[k]):
+                self._kept_units[k] = torch.cat([self._kept_units[k], self._unit[k][None]])
             success = float(info["task_success"])
             reward[k] = paper_reward(
                 success, valid, success_weight=self.success_weight, valid_weight=self.valid_weight,
@@ -278,11 +292,14 @@ class MemoryControlEnv(EnvBase):
         actions = [list(self.envs[k].language_skill_set) for k in indices]
         with torch.no_grad():
             responses, embeddings = self.backbone.act_and_embed(observations, instructions, contexts, actions)
+        embeddings = embeddings.float()
+        units = embeddings / embeddings.norm(dim=-1, keepdim=True).clamp_min(1e-8)  # (n, D), one op for all rows
         for row, k in enumerate(indices):
             self._responses[k] = responses[row]
-            embedding = embeddings[row].float()
-            self._embedding[k] = embedding
-            self._max_similarity[k] = _max_cosine(embedding, self.banks[k])
+            self._embedding[k] = embeddings[row]
+            self._unit[k] = units[row]
+            kept = self._kept_units[k]
+            self._max_similarity[k] = float((kept @ units[row]).max()) if kept.shape[0] else -1.0
             self._descriptions[k] = observations[row].get("description", "")
         if self.ask_agent_keep:  # μ_Simple: one more batched agent call, asking whether to keep
             keeps = self.backbone.should_keep_batch(observations, instructions, contexts)
@@ -290,27 +307,19 @@ class MemoryControlEnv(EnvBase):
                 self._agent_keep[k] = float(keep)
 
     def _output(self) -> TensorDictBase:
-        return TensorDict(
-            {
-                "embedding": self._embedding.clone(),
-                "max_similarity": _column(self._max_similarity),
-                "agent_keep": _column(self._agent_keep),
-                "episode_index": _column(self._episode_index, torch.int64),
-                "task_success": _column(self._task_success),
-                "action_valid": _column(self._action_valid),
-                "description": NonTensorStack(*self._descriptions),
-            },
-            batch_size=self.batch_size,
-        )
+        out = {
+            "embedding": self._embedding.clone(),
+            "max_similarity": _column(self._max_similarity),
+            "agent_keep": _column(self._agent_keep),
+            "episode_index": _column(self._episode_index, torch.int64),
+            "task_success": _column(self._task_success),
+            "action_valid": _column(self._action_valid),
+        }
+        if self.text_observation:
+            out["description"] = NonTensorStack(*self._descriptions)
+        return TensorDict(out, batch_size=self.batch_size)
 
 
 def _column(values: list, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     return torch.tensor(values, dtype=dtype).unsqueeze(-1)  # (B, 1)
 
-
-def _max_cosine(embedding: torch.Tensor, bank: MemoryBank) -> float:
-    """Cosine similarity of ``embedding`` (D,) to the closest kept entry of C; -1 when C is empty."""
-    kept = [entry.embedding for entry in bank if entry.embedding is not None]
-    if not kept:
-        return -1.0
-    return float(torch.nn.functional.cosine_similarity(torch.stack(kept), embedding[None], dim=-1).max())
