@@ -193,7 +193,9 @@ def pipeline(
     return wall, cpu, construction, collector._frames, played
 
 
-def compare(cfg: DictConfig, num_envs: int, gate: str, batches: int, seed: int, text: bool) -> dict[str, float]:
+def compare(
+    cfg: DictConfig, num_envs: int, gate: str, batches: int, seed: int, text: bool
+) -> dict[str, float]:
     """One repeat: the pipeline, then the bare loop for as many env steps; both from the same seeds."""
     torch.manual_seed(seed)
     policy, keep = make_policy(cfg, gate)

@@ -126,8 +126,8 @@ class ExpertBuffer:
             (and that rule's embedding column as ``embedding``).
         seed: seeds the sampler (its own generator, so sampling is reproducible).
         in_memory: sample from a RAM copy (``LazyTensorStorage``) instead of the memmap. On an idle machine
-            both sample at the same rate (``benchmarks/offline_throughput.py``: RAM over memmap 1.04-1.17); with the cores
-            contended, the memmap's page faults slowed offline training several-fold, so the training stage
+            both sample at about the same rate (``benchmarks/offline_throughput.py``: RAM over memmap
+            1.04-1.17); with the cores contended, the memmap's page faults slowed offline training several-fold, so the training stage
             reads the RAM copy. The memmap stays the persisted form; ``save`` writes it either way.
     """
 
@@ -277,7 +277,9 @@ def collect_expert_episodes(
             if rule != LABEL_RULES[0] and not backbone.embeds_context:
                 embeddings[rule] += embeddings[LABEL_RULES[0]][-len(steps) :]  # the same inputs
                 continue
-            embeddings[rule] += _embed_with_context(backbone, observations, steps, instruction, labels[rule], horizon)
+            embeddings[rule] += _embed_with_context(
+                backbone, observations, steps, instruction, labels[rule], horizon
+            )
         for t, step in enumerate(steps):
             rows.append(
                 {
@@ -302,8 +304,12 @@ def collect_expert_episodes(
 
     data = TensorDict(
         {
-            **{f"embedding_{rule}": torch.stack(embeddings[rule]) if rows else torch.zeros(0, backbone.embedding_dim)
-               for rule in LABEL_RULES},  # fmt: skip
+            **{
+                f"embedding_{rule}": torch.stack(embeddings[rule])
+                if rows
+                else torch.zeros(0, backbone.embedding_dim)
+                for rule in LABEL_RULES
+            },  # fmt: skip
             "label_paper": column("label_paper"),
             "label_hindsight": column("label_hindsight"),
             "valid": column("valid"),

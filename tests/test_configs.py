@@ -58,4 +58,3 @@ def test_every_recipe_composes_over_the_default(recipe):
 def test_bad_values_fail_naming_the_valid_choices(override, message):
     with pytest.raises(ValueError, match=message):
         validate_config(_compose("default", override.split()))
-

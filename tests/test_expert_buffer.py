@@ -36,7 +36,9 @@ def test_hindsight_labels_mark_first_sightings_of_what_is_needed_and_progress():
 def test_hindsight_labels_see_only_the_context_the_labels_built_and_keep_unseen_changes():
     steps = [
         _step(["red ball"], "turn left", True),  # kept: the instruction names the ball
-        _step(["grey door"], "go through the grey door", True),  # kept: passing a door leaves no trace in view
+        _step(
+            ["grey door"], "go through the grey door", True
+        ),  # kept: passing a door leaves no trace in view
         _step(["blue key"], "put down the object in hand", False),  # an invalid put-down changed nothing
         _step(["red ball"], "turn left", True),  # the ball's entry is still within the horizon of 2
         _step(["blue key"], "put down the object in hand", True),  # kept: the ball's entry leaves the horizon
@@ -127,7 +129,9 @@ def test_buffer_balances_classes_and_survives_a_reload(tmp_path):
     loaded.balance()
     assert abs(torch.cat([loaded.sample()["label"] for _ in range(10)]).mean().item() - 0.5) < 0.05
     in_memory = ExpertBuffer.load(tmp_path / "expert", batch_size=400, in_memory=True)
-    torch.testing.assert_close(in_memory.storage[: len(in_memory)]["embedding_paper"], data["embedding_paper"])
+    torch.testing.assert_close(
+        in_memory.storage[: len(in_memory)]["embedding_paper"], data["embedding_paper"]
+    )
     batch = in_memory.sample()
     torch.testing.assert_close(batch["embedding"], batch["embedding_paper"])  # the label rule's column
 

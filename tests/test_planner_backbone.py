@@ -97,9 +97,11 @@ def test_encoder_reads_the_context_like_a_prompt_final_hidden_state(env):
     assert alone[block][:24].sum() == 0 and alone[block][24:48].sum() == len(set(names) & _pairs(names))
     # The same view in context: all of it remembered, none of it new; fullness and the kept start view show.
     assert remembered[block][24:48].sum() == 0 and remembered[block][:24].sum() == alone[block][24:48].sum()
-    assert remembered[block][48] == pytest.approx(1 / 8) and remembered[block][49] == float(obs["env_step"] == 0)
+    assert remembered[block][48] == pytest.approx(1 / 8) and remembered[block][49] == float(
+        obs["env_step"] == 0
+    )
     # Everything before the context block is the (O_c, I) part, unchanged by the context.
-    assert (alone[: -N_CONTEXT_FEATURES] == remembered[: -N_CONTEXT_FEATURES]).all()
+    assert (alone[:-N_CONTEXT_FEATURES] == remembered[:-N_CONTEXT_FEATURES]).all()
     backbone = PlannerBackbone()
     assert backbone.embeds_context
     _, embeddings = backbone.act_and_embed([obs], [instruction], [[kept]], [env.language_skill_set])

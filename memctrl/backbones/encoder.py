@@ -35,7 +35,9 @@ HASH_BUCKETS = 64
 _PAIR = re.compile(r"\b(" + "|".join(COLORS) + r") (" + "|".join(TYPES) + r")s?\b")
 _WORD = re.compile(r"[a-z]+")
 N_CONTEXT_FEATURES = 24 + 24 + 1 + 1
-N_FEATURES = 24 + 24 + 18 + 24 + 24 + 4 + 6 + HASH_BUCKETS + HASH_BUCKETS + N_GRID_TYPES + 1 + N_CONTEXT_FEATURES
+N_FEATURES = (
+    24 + 24 + 18 + 24 + 24 + 4 + 6 + HASH_BUCKETS + HASH_BUCKETS + N_GRID_TYPES + 1 + N_CONTEXT_FEATURES
+)
 FULL_CONTEXT = 8  # entries at which the fullness feature saturates
 
 

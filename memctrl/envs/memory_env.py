@@ -293,7 +293,9 @@ class MemoryControlEnv(EnvBase):
         with torch.no_grad():
             responses, embeddings = self.backbone.act_and_embed(observations, instructions, contexts, actions)
         embeddings = embeddings.float()
-        units = embeddings / embeddings.norm(dim=-1, keepdim=True).clamp_min(1e-8)  # (n, D), one op for all rows
+        units = embeddings / embeddings.norm(dim=-1, keepdim=True).clamp_min(
+            1e-8
+        )  # (n, D), one op for all rows
         for row, k in enumerate(indices):
             self._responses[k] = responses[row]
             self._embedding[k] = embeddings[row]
@@ -322,4 +324,3 @@ class MemoryControlEnv(EnvBase):
 
 def _column(values: list, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     return torch.tensor(values, dtype=dtype).unsqueeze(-1)  # (B, 1)
-
