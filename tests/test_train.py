@@ -181,3 +181,22 @@ def test_restart_stage_expert_redoes_the_buffer_but_keeps_the_api_cache(tmp_path
     train(toy(tmp_path, "stage=expert", "restart_stage=expert"))
     assert cached.read_text() == "{}"
     assert (tmp_path / "expert" / "buffer" / "storage_metadata.json").is_file()
+
+
+def test_rl_from_the_hindsight_head_with_a_critic_resumes_both(tmp_path):
+    from memctrl.heads import MemoryHead
+
+    overrides = ("stage=all", "online.init=hindsight", "online.baseline=value", "checkpoint.online_every=1",
+                 "eval.methods=[none]")  # fmt: skip
+    train(toy(tmp_path, *overrides, "online.iterations=1"))
+    state = torch.load(tmp_path / "checkpoints" / "online.pt", weights_only=True)
+    assert "critic" in state and state["step"] == 1
+    start = MemoryHead.from_pretrained(tmp_path / "heads" / "offline_hindsight")
+    after_one = MemoryHead.from_pretrained(tmp_path / "heads" / "rl")
+    # μ_RL started from the hindsight head: one Adam step moves it only a little away.
+    drift = max((a - b).abs().max().item() for a, b in zip(start.parameters(), after_one.parameters(), strict=True))
+    assert 0 < drift < 0.05
+    # A longer run on the same directory resumes the online stage from the checkpoint, critic included.
+    (tmp_path / "state.json").unlink()  # forget that the stages finished; the checkpoints stay
+    train(toy(tmp_path, *overrides, "online.iterations=2"))
+    assert torch.load(tmp_path / "checkpoints" / "online.pt", weights_only=True)["step"] == 2
