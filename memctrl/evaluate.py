@@ -15,7 +15,7 @@ from typing import Any
 import hydra
 import torch
 from omegaconf import DictConfig
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
@@ -27,7 +27,7 @@ from memctrl.metrics import EpisodeRecord
 
 def evaluate_gate(
     cfg: Any,
-    gate: TensorDictModule,
+    gate: TensorDictModuleBase,
     backbone: Backbone,
     *,
     subsets: Sequence[str],
@@ -74,7 +74,7 @@ def evaluate_gate(
 
 def _play(
     env: MemoryControlEnv,
-    gate: TensorDictModule,
+    gate: TensorDictModuleBase,
     subset: str,
     num_episodes: int,
     *,

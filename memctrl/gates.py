@@ -10,7 +10,8 @@
 from __future__ import annotations
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from memctrl.heads import MemoryHead, make_memory_actor
@@ -51,6 +52,25 @@ class _Copy(nn.Module):
         return agent_keep.float()
 
 
+class _Gate(TensorDictModuleBase):
+    """A rule gate: ``action = rule(tensordict[in_key])``, written straight into the tensordict.
+
+    ``TensorDictModule`` would pass every output through ``TensorDict.from_any``, which (tensordict 0.14) calls
+    ``importlib.util.find_spec("pandas")`` each time: on a CPU step of the planner that search alone costs more
+    than the gate.
+    """
+
+    def __init__(self, rule: nn.Module, in_key: str) -> None:
+        super().__init__()
+        self.rule = rule
+        self.in_keys = [in_key]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("action", self.rule(tensordict.get(self.in_keys[0])))
+        return tensordict
+
+
 def make_gate(
     name: str,
     *,
@@ -58,22 +78,20 @@ def make_gate(
     keep_rate: float | None = None,
     novelty_threshold: float = 0.9,
     seed: int = 0,
-) -> TensorDictModule:
+) -> TensorDictModuleBase:
     """A policy writing ``action`` (b, float ``(B, 1)``) for the gate ``name`` (one of ``GATES``)."""
     if name == "none":
-        return TensorDictModule(_Constant(0.0), in_keys=["embedding"], out_keys=["action"])
+        return _Gate(_Constant(0.0), "embedding")
     if name == "complete":
-        return TensorDictModule(_Constant(1.0), in_keys=["embedding"], out_keys=["action"])
+        return _Gate(_Constant(1.0), "embedding")
     if name == "simple":
-        return TensorDictModule(_Copy(), in_keys=["agent_keep"], out_keys=["action"])
+        return _Gate(_Copy(), "agent_keep")
     if name == "novelty":
-        return TensorDictModule(
-            _Threshold(novelty_threshold), in_keys=["max_similarity"], out_keys=["action"]
-        )
+        return _Gate(_Threshold(novelty_threshold), "max_similarity")
     if name == "random":
         if keep_rate is None or not 0.0 <= keep_rate <= 1.0:
             raise ValueError(f"the random gate needs keep_rate in [0, 1], got {keep_rate!r}")
-        return TensorDictModule(_Bernoulli(keep_rate, seed), in_keys=["embedding"], out_keys=["action"])
+        return _Gate(_Bernoulli(keep_rate, seed), "embedding")
     if name == "head":
         if head is None:
             raise ValueError("the head gate needs a trained MemoryHead (head=...)")
