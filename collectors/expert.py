@@ -127,8 +127,9 @@ class ExpertBuffer:
         seed: seeds the sampler (its own generator, so sampling is reproducible).
         in_memory: sample from a RAM copy (``LazyTensorStorage``) instead of the memmap. On an idle machine
             both sample at about the same rate (``benchmarks/offline_throughput.py``: RAM over memmap
-            1.04-1.17); with the cores contended, the memmap's page faults slowed offline training several-fold, so the training stage
-            reads the RAM copy. The memmap stays the persisted form; ``save`` writes it either way.
+            1.04-1.17); with the cores contended, the memmap's page faults slowed offline training several-fold,
+            so the training stage reads the RAM copy. The memmap stays the persisted form; ``save`` writes it
+            either way.
     """
 
     def __init__(

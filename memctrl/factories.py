@@ -42,7 +42,7 @@ def validate_config(cfg: DictConfig) -> None:
     _choice(cfg.expert.labels, LABELS, "expert.labels")
     _choice(cfg.logger.backend, LOGGER_BACKENDS, "logger.backend")
     _choice(cfg.online.baseline, BASELINES, "online.baseline")
-    _choice(cfg.online.init, ("scratch", "offline", "paper", "hindsight"), "online.init")
+    _choice(cfg.online.init, ("scratch", "offline", *LABELS), "online.init")
     if cfg.online.init in LABELS and cfg.online.init != cfg.expert.labels and not cfg.offline.compare_labels:
         raise ValueError(
             f"online.init={cfg.online.init} starts from the head trained on {cfg.online.init} labels, which only "

@@ -194,9 +194,11 @@ def test_rl_from_the_hindsight_head_with_a_critic_resumes_both(tmp_path):
     start = MemoryHead.from_pretrained(tmp_path / "heads" / "offline_hindsight")
     after_one = MemoryHead.from_pretrained(tmp_path / "heads" / "rl")
     # μ_RL started from the hindsight head: one Adam step moves it only a little away.
-    drift = max((a - b).abs().max().item() for a, b in zip(start.parameters(), after_one.parameters(), strict=True))
+    drift = max(
+        (a - b).abs().max().item() for a, b in zip(start.parameters(), after_one.parameters(), strict=True)
+    )
     assert 0 < drift < 0.05
-    # A longer run on the same directory resumes the online stage from the checkpoint, critic included.
+    # A longer run on the same directory resumes the online stage from its checkpoint (which holds the critic).
     (tmp_path / "state.json").unlink()  # forget that the stages finished; the checkpoints stay
     train(toy(tmp_path, *overrides, "online.iterations=2"))
     assert torch.load(tmp_path / "checkpoints" / "online.pt", weights_only=True)["step"] == 2

@@ -293,9 +293,8 @@ class MemoryControlEnv(EnvBase):
         with torch.no_grad():
             responses, embeddings = self.backbone.act_and_embed(observations, instructions, contexts, actions)
         embeddings = embeddings.float()
-        units = embeddings / embeddings.norm(dim=-1, keepdim=True).clamp_min(
-            1e-8
-        )  # (n, D), one op for all rows
+        norms = embeddings.norm(dim=-1, keepdim=True).clamp_min(1e-8)  # (n, 1), one op for all rows
+        units = embeddings / norms  # (n, D)
         for row, k in enumerate(indices):
             self._responses[k] = responses[row]
             self._embedding[k] = embeddings[row]
