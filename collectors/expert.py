@@ -14,8 +14,9 @@ labelled. Two label rules are stored side by side:
   and an agent that forgets it goes back or picks the object up again). The context is the one the rule's own
   labels build, cut to the horizon.
 
-The student's embedding of step t is taken with the context the rule's labels would have given it (a memory
-bank fed by those labels, cut to ``horizon``), so μ learns from the inputs it will see when it gates: one
+The student's embedding of step t is taken with the expert's action (the entry μ decides on; a backbone whose
+``embeds_action`` is false ignores it) and the context the rule's labels would have given it (a memory bank fed
+by those labels, cut to ``horizon``), so μ learns from the inputs it will see when it gates: one
 ``embedding_paper`` and one ``embedding_hindsight`` column (one computation, shared, for a backbone whose
 embedding ignores the context).
 
@@ -340,7 +341,7 @@ def _embed_with_context(
     bank, out = MemoryBank(horizon), []
     for observation, step, label in zip(observations, steps, labels, strict=True):
         with torch.no_grad():
-            out.append(backbone.embed(observation, instruction, bank.context()).float())
+            out.append(backbone.embed(observation, instruction, bank.context(), step["action"]).float())
         entry = MemoryEntry(observation=observation, action=step["action"], feedback=step["feedback"],
                             step=int(observation.get("env_step", 0)), success=step["valid"])  # fmt: skip
         update_memory(bank, entry, label > 0.5)

@@ -22,11 +22,12 @@ env:
 
 backbone:
   kind: planner                       # planner | hf
-  embedding_dim: 320                  # D of the planner's frozen encoder (>= its 264 features)
+  embedding_dim: 336                  # D of the planner's frozen encoder (>= its 325 features)
   p_random_action: 0.1                # planner imperfection: chance per step of a random skill
   p_hallucinate: 0.1                  # planner imperfection: chance per step of navigating to an unseen object
   p_distract: 0.06                    # planner imperfection: added random-skill chance per context entry showing
                                       # nothing the instruction names (capped at 0.5): context length hurts
+  embed_action: true                  # planner: the embedding also reads the proposed action (the entry μ gates)
   seed: 0
   # hf only (see configs/recipes/): a hub id or a local directory, and how to run it
   model: null
@@ -72,13 +73,14 @@ offline:
 online:
   iterations: 60                      # collector batches (one Adam step each)
   episodes_per_batch: 32              # complete episodes per batch
-  lr: 3.0e-3
+  lr: 1.0e-3
   gamma: 0.95                         # discount of the Monte-Carlo return
   baseline: mean                      # mean (batch mean) | value (a critic V(e) fitted to the returns) | none
   normalize_advantage: true
   entropy_coeff: 0.01
   grad_clip: 1.0                      # max grad norm
-  init: scratch                       # scratch | offline (head_offline) | paper | hindsight (that rule's head)
+  init: hindsight                     # scratch | offline (head_offline) | paper | hindsight (that rule's head):
+                                      # REINFORCE fine-tunes μ_hindsight (from scratch it collapses; README)
 
 collector:
   num_workers: 1                      # processes collecting online episodes (torchrl MultiSyncCollector when > 1)

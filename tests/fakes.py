@@ -45,12 +45,13 @@ class EchoBackbone:
 
     embedding_dim = 8
     embeds_context = False
+    embeds_action = False
 
     def __init__(self, invalid: bool = False) -> None:
         self.invalid = invalid
         self.calls = 0
 
-    def embed(self, observation, instruction, context=()):
+    def embed(self, observation, instruction, context=(), action=None):
         return torch.full((self.embedding_dim,), float(observation["env_step"]))
 
     def act(self, observation, instruction, context, action_names):

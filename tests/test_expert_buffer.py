@@ -66,6 +66,13 @@ def test_planner_embeddings_are_taken_with_the_context_each_rule_builds():
     # Step 0 of every episode has an empty context under both rules: the same embedding.
     first = data["step"].squeeze(-1) == 0
     torch.testing.assert_close(data["embedding_paper"][first], data["embedding_hindsight"][first])
+    # ... and each step is embedded with the expert's action, the one its memory entry would hold.
+    env.reset(episode_index=rows[0]["episode_index"])
+    observation, instruction = env.last_observation, env.episode_language_instruction
+    torch.testing.assert_close(
+        data["embedding_paper"][0], backbone.embed(observation, instruction, (), rows[0]["action"])
+    )
+    assert not torch.equal(data["embedding_paper"][0], backbone.embed(observation, instruction, (), None))
 
 
 def test_fallible_expert_replaces_actions_at_the_configured_rate():

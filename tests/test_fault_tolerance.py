@@ -21,7 +21,7 @@ EPISODES = 12  # per subset
 # Long enough stages that a kill lands inside each of them, short enough for CI.
 OVERRIDES = [f"expert.episodes_per_subset={EPISODES}", "checkpoint.expert_chunk=3", "offline.steps=600",
              "checkpoint.offline_every=50", "online.iterations=8", "checkpoint.online_every=1",
-             "eval.methods=[none,complete,head_offline,head_rl,random_rl]", "offline.compare_labels=false",
+             "eval.methods=[none,complete,head_offline,head_rl,random_rl]", "offline.compare_labels=false", "online.init=offline",
              "logger.backend="]  # fmt: skip
 
 

@@ -61,7 +61,7 @@ def test_toy_recipe_with_the_hf_backbone_runs_every_stage(tmp_path):
                  "backbone.image_size=56", "env.render=true", "env.resolution=56", "expert.episodes_per_subset=2",
                  "online.iterations=1", "online.episodes_per_batch=2", "env.num_envs=2", "eval.episodes=1",
                  "eval.num_envs=1", "eval.methods=[none,complete,simple,head_offline,head_rl,random_rl,novelty]",
-                 "offline.compare_labels=false", "logger.backend="]  # fmt: skip
+                 "offline.compare_labels=false", "online.init=offline", "logger.backend="]  # fmt: skip
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
         cfg = compose(config_name="toy", overrides=overrides)
     results = train(cfg)

@@ -26,15 +26,15 @@ def test_planner_backbone_is_a_backbone():
 
 
 def test_encoder_is_deterministic_dense_and_lossless(env):
-    a = ObservationEncoder(320, seed=0)
-    b = ObservationEncoder(320, seed=0)
+    a = ObservationEncoder(336, seed=0)
+    b = ObservationEncoder(336, seed=0)
     obs, instruction = env.last_observation, env.episode_language_instruction
     e = a(obs, instruction)
-    assert e.shape == (320,) and e.dtype == torch.float32
+    assert e.shape == (336,) and e.dtype == torch.float32
     torch.testing.assert_close(e, b(obs, instruction))
     assert (e != 0).float().mean() > 0.9  # dense, like a model's hidden state
     # The rotation is orthogonal: the features come back exactly.
-    features = torch.zeros(320)
+    features = torch.zeros(336)
     features[:N_FEATURES] = torch.from_numpy(a.features(obs, instruction))
     torch.testing.assert_close(torch.from_numpy(a._rotation).T @ e, features, atol=1e-5, rtol=0)
 
@@ -70,7 +70,8 @@ def test_act_and_embed_matches_one_at_a_time(env):
     obs, instruction, skills = env.last_observation, env.episode_language_instruction, env.language_skill_set
     responses, embeddings = backbone.act_and_embed([obs, obs], [instruction] * 2, [[], []], [skills, skills])
     assert responses == [backbone.act(obs, instruction, [], skills)] * 2
-    torch.testing.assert_close(embeddings, torch.stack([backbone.embed(obs, instruction)] * 2))
+    (action,) = decode_plan(responses[0], skills)  # each observation is embedded with the action it proposes
+    torch.testing.assert_close(embeddings, torch.stack([backbone.embed(obs, instruction, (), action)] * 2))
 
 
 def test_reseed_replays_the_same_imperfections(env):
@@ -83,7 +84,7 @@ def test_reseed_replays_the_same_imperfections(env):
 
 
 def test_encoder_reads_the_context_like_a_prompt_final_hidden_state(env):
-    from memctrl.backbones.encoder import N_CONTEXT_FEATURES
+    from memctrl.backbones.encoder import N_ACTION_FEATURES, N_CONTEXT_FEATURES
     from memctrl.memory import MemoryEntry
 
     enc = ObservationEncoder()
@@ -92,7 +93,8 @@ def test_encoder_reads_the_context_like_a_prompt_final_hidden_state(env):
     assert names, "the fixture's first observation shows objects"
     kept = MemoryEntry(observation=obs, action="turn left", feedback="", step=obs["env_step"])
     alone, remembered = enc.features(obs, instruction), enc.features(obs, instruction, [kept])
-    block = slice(-N_CONTEXT_FEATURES, None)
+    end = N_FEATURES - N_ACTION_FEATURES
+    block = slice(end - N_CONTEXT_FEATURES, end)
     # Empty context: nothing remembered, everything in view is new to memory.
     assert alone[block][:24].sum() == 0 and alone[block][24:48].sum() == len(set(names) & _pairs(names))
     # The same view in context: all of it remembered, none of it new; fullness and the kept start view show.
@@ -101,11 +103,48 @@ def test_encoder_reads_the_context_like_a_prompt_final_hidden_state(env):
         obs["env_step"] == 0
     )
     # Everything before the context block is the (O_c, I) part, unchanged by the context.
-    assert (alone[:-N_CONTEXT_FEATURES] == remembered[:-N_CONTEXT_FEATURES]).all()
+    assert (alone[: block.start] == remembered[: block.start]).all()
     backbone = PlannerBackbone()
     assert backbone.embeds_context
-    _, embeddings = backbone.act_and_embed([obs], [instruction], [[kept]], [env.language_skill_set])
-    torch.testing.assert_close(embeddings[0], backbone.embed(obs, instruction, [kept]))
+    responses, embeddings = backbone.act_and_embed([obs], [instruction], [[kept]], [env.language_skill_set])
+    (action,) = decode_plan(responses[0], env.language_skill_set)
+    torch.testing.assert_close(embeddings[0], backbone.embed(obs, instruction, [kept], action))
+
+
+def test_encoder_reads_the_proposed_action(env):
+    from memctrl.backbones.encoder import N_ACTION_FEATURES, SKILL_KINDS, parse_skill
+    from memctrl.memory import MemoryEntry
+
+    enc = ObservationEncoder()
+    obs, instruction = env.last_observation, env.episode_language_instruction
+    seen = obs["objects"][0]["name"]
+    assert parse_skill(f"go through the {seen}") == ("go through", seen)
+    assert parse_skill("turn left") == ("turn left", None) and parse_skill("fly away") == (None, None)
+    block = slice(N_FEATURES - N_ACTION_FEATURES, N_FEATURES)
+    turn = enc.features(obs, instruction, (), "turn right")[block]
+    assert turn[SKILL_KINDS.index("turn right")] == 1 and turn.sum() == 1  # no object: no target flags
+    none = enc.features(obs, instruction, (), None)[block]
+    assert (
+        none[len(SKILL_KINDS)] == 1 and none.sum() == 1
+    )  # no action (or an unreadable one) has its own slot
+    # The target flags: named by the instruction, in view, shown by the context.
+    kept = MemoryEntry(observation=obs, action="turn left", feedback="", step=obs["env_step"])
+    pick = enc.features(obs, instruction, [kept], f"navigate to the {seen}")[block]
+    assert pick[SKILL_KINDS.index("navigate to")] == 1
+    assert list(pick[-3:]) == [float(seen in instruction), 1.0, 1.0]
+    # Only the action block moves with the action.
+    other = enc.features(obs, instruction, [kept], "turn left")
+    assert (
+        other[: block.start]
+        == enc.features(obs, instruction, [kept], f"navigate to the {seen}")[: block.start]
+    ).all()
+    # embed_action=False: the action is not read, as at the end of the prompt.
+    blind = PlannerBackbone(embed_action=False)
+    assert not blind.embeds_action
+    torch.testing.assert_close(blind.embed(obs, instruction, (), "turn left"), blind.embed(obs, instruction))
+    assert not torch.equal(
+        PlannerBackbone().embed(obs, instruction, (), "turn left"), blind.embed(obs, instruction)
+    )
 
 
 def _pairs(names):

@@ -125,7 +125,7 @@ def test_non_finite_loss_stops_with_the_step_and_keeps_the_checkpoint(tmp_path, 
 
 def test_python_m_memctrl_train_runs_as_a_subprocess(tmp_path):
     cmd = [sys.executable, "-m", "memctrl.train", "--config-name", "toy", f"output_dir={tmp_path}",
-           "eval.methods=[none,complete,head_offline]", "offline.compare_labels=false", "logger.backend="]  # fmt: skip
+           "eval.methods=[none,complete,head_offline]", "offline.compare_labels=false", "online.init=offline", "logger.backend="]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert set(json.loads((tmp_path / "results.json").read_text())["methods"]) == {
@@ -144,7 +144,7 @@ def test_bad_config_fails_at_start_up_before_writing_anything(tmp_path):
 def test_python_m_memctrl_evaluate_reports_beside_the_run(toy_run):
     out, results = toy_run
     cmd = [sys.executable, "-m", "memctrl.evaluate", "--config-name", "toy", f"output_dir={out}",
-           "eval.methods=[none,head_rl]", "offline.compare_labels=false"]  # fmt: skip
+           "eval.methods=[none,head_rl]", "offline.compare_labels=false", "online.init=offline"]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     report = json.loads((out / "evaluate" / "results.json").read_text())

@@ -20,6 +20,7 @@ def make_backbone(cfg: Any) -> Backbone:
             p_random_action=cfg.p_random_action,
             p_hallucinate=cfg.p_hallucinate,
             p_distract=cfg.p_distract,
+            embed_action=cfg.embed_action,
             seed=cfg.seed,
         )
     if cfg.kind == "hf":

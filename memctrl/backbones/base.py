@@ -26,16 +26,23 @@ class Backbone(Protocol):
     Attributes:
         embedding_dim: D, the size of the embedding the memory head reads.
         embeds_context: whether the embedding reads the context ``c`` as well as ``(O_c, I)``.
+        embeds_action: whether the embedding reads the proposed action ``a`` too (the entry μ decides on).
     """
 
     embedding_dim: int
     embeds_context: bool
+    embeds_action: bool
 
     def embed(
-        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry] = ()
+        self,
+        observation: dict[str, Any],
+        instruction: str,
+        context: Sequence[MemoryEntry] = (),
+        action: str | None = None,
     ) -> torch.Tensor:
-        """The ``(D,)`` embedding of one observation under one instruction, given the memory context (which a
-        backbone whose ``embeds_context`` is false ignores)."""
+        """The ``(D,)`` embedding of one observation under one instruction, given the memory context and the
+        proposed action name (which a backbone whose ``embeds_context`` / ``embeds_action`` is false ignores).
+        ``act_and_embed`` embeds each observation with the action it proposes."""
         ...
 
     def act(

@@ -1,8 +1,8 @@
 """A frozen, deterministic encoder of an observation and an instruction: the CPU planner's "embedding".
 
 It stands in for an MLLM's pooled hidden state so that μ can be trained on a CPU. Like the hidden state at the
-end of an MLLM's prompt, which has read the observation, the instruction and the memory context, it describes
-(O_c, I, c). Features (314 of them):
+end of an MLLM's response, which has read the observation, the instruction and the memory context and written
+the proposed action, it describes (O_c, I, c, a): the memory entry μ decides on. Features (325 of them):
 
 - the view: how close each visible (colour, type) object is (1 / (1 + distance)), which one is right ahead,
   door states, and a histogram of the 7×7 symbolic grid;
@@ -11,7 +11,9 @@ end of an MLLM's prompt, which has read the observation, the instruction and the
 - the description: a hashed word bag;
 - whether this is the episode's first observation;
 - the context: which (colour, type) objects its observations show, which objects in view it does not show (new
-  to memory), how full it is (entries / 8, capped at 1) and whether it holds the starting view.
+  to memory), how full it is (entries / 8, capped at 1) and whether it holds the starting view;
+- the proposed action a (a BabyAI-EB skill name, or none): its kind, and whether the object it names is one the
+  instruction names, is in view, or is shown by the context.
 
 The feature vector is zero-padded to ``embedding_dim`` and rotated by a fixed random orthogonal matrix (seeded),
 so the embedding is dense like a real model's while losing nothing: an MLP can learn whatever the features hold.
@@ -34,15 +36,26 @@ N_GRID_TYPES = 11  # minigrid.core.constants.OBJECT_TO_IDX
 HASH_BUCKETS = 64
 _PAIR = re.compile(r"\b(" + "|".join(COLORS) + r") (" + "|".join(TYPES) + r")s?\b")
 _WORD = re.compile(r"[a-z]+")
+SKILL_KINDS = ("navigate to", "pick up", "put down", "open", "turn left", "turn right", "go through")
+_SKILL = re.compile(r"^(" + "|".join(SKILL_KINDS) + r")(?: the (\w+ \w+))?")
 N_CONTEXT_FEATURES = 24 + 24 + 1 + 1
+N_ACTION_FEATURES = len(SKILL_KINDS) + 1 + 3
 N_FEATURES = (
     24 + 24 + 18 + 24 + 24 + 4 + 6 + HASH_BUCKETS + HASH_BUCKETS + N_GRID_TYPES + 1 + N_CONTEXT_FEATURES
-)
+    + N_ACTION_FEATURES
+)  # fmt: skip
 FULL_CONTEXT = 8  # entries at which the fullness feature saturates
 
 
 def _pair_index(color: str, kind: str) -> int:
     return COLORS.index(color) * len(TYPES) + TYPES.index(kind)
+
+
+def parse_skill(action: str | None) -> tuple[str | None, str | None]:
+    """``(kind, target)`` of a BabyAI-EB skill name (``"go through the red door"`` → ``("go through", "red
+    door")``); ``(None, None)`` for no action or an unknown one."""
+    match = _SKILL.match(action or "")
+    return (match.group(1), match.group(2)) if match else (None, None)
 
 
 def _hash_bag(text: str) -> np.ndarray:
@@ -53,16 +66,16 @@ def _hash_bag(text: str) -> np.ndarray:
 
 
 class ObservationEncoder:
-    """``(observation, instruction, context) -> (D,)`` float tensor; frozen (no parameters), deterministic.
+    """``(observation, instruction, context, action) -> (D,)`` float tensor; frozen (no parameters), deterministic.
 
     Args:
-        embedding_dim: D; at least the number of features (264).
+        embedding_dim: D; at least ``N_FEATURES``.
 
     Keyword Args:
         seed: seed of the fixed orthogonal rotation.
     """
 
-    def __init__(self, embedding_dim: int = 320, *, seed: int = 0) -> None:
+    def __init__(self, embedding_dim: int = 336, *, seed: int = 0) -> None:
         if embedding_dim < N_FEATURES:
             raise ValueError(
                 f"embedding_dim must be >= {N_FEATURES} (the number of features), got {embedding_dim}"
@@ -74,9 +87,14 @@ class ObservationEncoder:
         self._instruction_cache: dict[str, np.ndarray] = {}
 
     def features(
-        self, observation: dict[str, Any], instruction: str, context: Sequence[Any] = ()
+        self,
+        observation: dict[str, Any],
+        instruction: str,
+        context: Sequence[Any] = (),
+        action: str | None = None,
     ) -> np.ndarray:
-        """The unrotated ``(N_FEATURES,)`` feature vector; ``context`` holds ``MemoryEntry`` s, oldest first."""
+        """The unrotated ``(N_FEATURES,)`` feature vector; ``context`` holds ``MemoryEntry`` s, oldest first, and
+        ``action`` is the proposed skill name (``None``: no action)."""
         view = np.zeros(24, dtype=np.float32)
         ahead = np.zeros(24, dtype=np.float32)
         doors = np.zeros((len(COLORS), len(DOOR_STATES)), dtype=np.float32)
@@ -96,17 +114,20 @@ class ObservationEncoder:
             grid = np.bincount(np.asarray(symbolic)[..., 0].ravel(), minlength=N_GRID_TYPES)[:N_GRID_TYPES]
             grid = grid.astype(np.float32) / max(1, np.asarray(symbolic)[..., 0].size)
         first = np.array([float(observation.get("env_step", 1) == 0)], dtype=np.float32)
+        instruction_features = self._instruction_features(instruction)
+        context_features = _context_features(view, context)
         return np.concatenate(
             [
                 view,
                 ahead,
                 doors.ravel(),
                 carrying,
-                self._instruction_features(instruction),
+                instruction_features,
                 _hash_bag(observation.get("description", "")),
                 grid,
                 first,
-                _context_features(view, context),
+                context_features,
+                _action_features(action, view, context_features[:24], instruction_features[:24]),
             ]
         )
 
@@ -127,10 +148,14 @@ class ObservationEncoder:
         return out
 
     def __call__(
-        self, observation: dict[str, Any], instruction: str, context: Sequence[Any] = ()
+        self,
+        observation: dict[str, Any],
+        instruction: str,
+        context: Sequence[Any] = (),
+        action: str | None = None,
     ) -> torch.Tensor:
         padded = np.zeros(self.embedding_dim, dtype=np.float32)
-        padded[:N_FEATURES] = self.features(observation, instruction, context)
+        padded[:N_FEATURES] = self.features(observation, instruction, context, action)
         return torch.from_numpy(self._rotation @ padded)  # (D,)
 
 
@@ -147,3 +172,18 @@ def _context_features(view: np.ndarray, context: Sequence[Any]) -> np.ndarray:
     new = ((view > 0) & (remembered == 0)).astype(np.float32)
     fullness = min(1.0, len(context) / FULL_CONTEXT)
     return np.concatenate([remembered, new, np.array([fullness, start_kept], dtype=np.float32)])
+
+
+def _action_features(
+    action: str | None, view: np.ndarray, remembered: np.ndarray, named: np.ndarray
+) -> np.ndarray:
+    """(11,): the skill's kind (one-hot, last slot: none or unknown), and whether its object is named by the
+    instruction, in view, or shown by the context."""
+    kind, target = parse_skill(action)
+    out = np.zeros(N_ACTION_FEATURES, dtype=np.float32)
+    out[SKILL_KINDS.index(kind) if kind else len(SKILL_KINDS)] = 1.0
+    color, _, kind_of = (target or "").partition(" ")
+    if color in COLORS and kind_of in TYPES:
+        pair = _pair_index(color, kind_of)
+        out[-3:] = (named[pair], float(view[pair] > 0), remembered[pair])
+    return out

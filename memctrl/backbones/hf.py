@@ -61,6 +61,7 @@ PLANNER_KEYS = (
     "p_random_action",
     "p_hallucinate",
     "p_distract",
+    "embed_action",
     "seed",
 )  # D comes from the model here
 KEEP_MAX_NEW_TOKENS = 8  # the μ_Simple answer is one word; a chat model may add a period or "Yes, because"
@@ -129,6 +130,7 @@ class HFBackbone:
         text_config = config.get_text_config()
         self.embedding_dim: int = text_config.hidden_size
         self.embeds_context = False  # μ reads the pooled prompt prefix, which precedes the context
+        self.embeds_action = False  # ... and the response
         num_states = text_config.num_hidden_layers + 1
         if not -num_states <= embedding_layer < num_states:
             raise ValueError(
@@ -184,11 +186,15 @@ class HFBackbone:
     # --- the Backbone protocol -------------------------------------------------------------------------------
 
     def embed(
-        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry] = ()
+        self,
+        observation: dict[str, Any],
+        instruction: str,
+        context: Sequence[MemoryEntry] = (),
+        action: str | None = None,
     ) -> torch.Tensor:
         """The ``(D,)`` embedding of one observation under one instruction (one prefill, no generation). It is
-        pooled over the prompt's prefix (header and current image), which precedes the context, so ``context``
-        does not change it (``embeds_context`` is false)."""
+        pooled over the prompt's prefix (header and current image), which precedes the context and the response,
+        so neither ``context`` nor ``action`` changes it (``embeds_context`` and ``embeds_action`` are false)."""
         return self.embed_batch([observation], [instruction])[0]
 
     def embed_batch(

@@ -29,16 +29,19 @@ class PlannerBackbone:
         p_random_action: chance per step of a uniformly random skill.
         p_hallucinate: chance per step of navigating to an instruction object the planner has not seen.
         p_distract: added chance of a random skill per context entry showing nothing the instruction names.
+        embed_action: the embedding also reads the proposed action (an MLLM's hidden state after its response);
+            false: only (O_c, I, c), as at the end of the prompt.
         seed: seeds the planner's imperfections and the encoder's rotation.
     """
 
     def __init__(
         self,
         *,
-        embedding_dim: int = 320,
+        embedding_dim: int = 336,
         p_random_action: float = 0.1,
         p_hallucinate: float = 0.1,
         p_distract: float = 0.0,
+        embed_action: bool = True,
         seed: int = 0,
     ) -> None:
         self.planner = ContextPlanner(
@@ -49,11 +52,16 @@ class PlannerBackbone:
         self.encoder = ObservationEncoder(embedding_dim, seed=seed)
         self.embedding_dim = embedding_dim
         self.embeds_context = True  # the encoder summarises (O_c, I, c), as a prompt-final hidden state does
+        self.embeds_action = embed_action
 
     def embed(
-        self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry] = ()
+        self,
+        observation: dict[str, Any],
+        instruction: str,
+        context: Sequence[MemoryEntry] = (),
+        action: str | None = None,
     ) -> torch.Tensor:
-        return self.encoder(observation, instruction, context)
+        return self.encoder(observation, instruction, context, action if self.embeds_action else None)
 
     def act(
         self,
@@ -72,14 +80,12 @@ class PlannerBackbone:
         action_names: Sequence[Sequence[str]],
     ) -> tuple[list[str], torch.Tensor]:
         # No batched forward to share on a CPU rule-based planner: one episode after the other.
-        responses = [
-            self.act(o, i, c, a)
-            for o, i, c, a in zip(observations, instructions, contexts, action_names, strict=True)
-        ]
-        embeddings = torch.stack(
-            [self.embed(o, i, c) for o, i, c in zip(observations, instructions, contexts, strict=True)]
-        )
-        return responses, embeddings  # (B,), (B, D)
+        responses, embeddings = [], []
+        for o, i, c, names in zip(observations, instructions, contexts, action_names, strict=True):
+            response = self.planner.act(o, i, list(c), list(names))
+            responses.append(json.dumps(response))
+            embeddings.append(self.embed(o, i, c, response["executable_plan"][0]["action_name"]))
+        return responses, torch.stack(embeddings)  # (B,), (B, D)
 
     def should_keep(
         self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]

@@ -80,7 +80,7 @@ class MemoryControlEnv(EnvBase):
         >>> from memctrl.backbones.planner import PlannerBackbone
         >>> env = MemoryControlEnv([BabyAIEBEnv(render=False) for _ in range(2)], PlannerBackbone(), horizon=4)
         >>> env.rollout(3)["embedding"].shape
-        torch.Size([2, 3, 320])
+        torch.Size([2, 3, 336])
     """
 
     def __init__(
