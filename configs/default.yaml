@@ -71,9 +71,9 @@ offline:
   compare_labels: true                # also train head_hindsight on the other label rule and evaluate it
 
 online:
-  iterations: 60                      # collector batches (one Adam step each)
-  episodes_per_batch: 32              # complete episodes per batch
-  lr: 1.0e-3
+  iterations: 30                      # collector batches (one Adam step each)
+  episodes_per_batch: 128             # complete episodes per batch
+  lr: 1.0e-4                          # fine-tuning μ_hindsight: at 1e-3 REINFORCE degrades it (README)
   gamma: 0.95                         # discount of the Monte-Carlo return
   baseline: mean                      # mean (batch mean) | value (a critic V(e) fitted to the returns) | none
   normalize_advantage: true
