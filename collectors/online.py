@@ -30,18 +30,21 @@ class MemoryEnvFactory:
         eval_set: the subsets spread over the env's sub-episodes.
         split: ``"train"`` or ``"eval"``.
         text_observation: carry the description text (``MemoryControlEnv``'s argument).
+        group_size: rollouts per episode (``MemoryControlEnv``'s argument).
     """
 
     cfg: dict
     eval_set: list[str]
     split: str = "train"
     text_observation: bool = True
+    group_size: int = 1
 
     def __call__(self, seed: int = 0) -> Any:
         from memctrl.envs.memory_env import MemoryControlEnv
 
         return MemoryControlEnv.from_config(OmegaConf.create(self.cfg), eval_set=self.eval_set, split=self.split,
-                                            text_observation=self.text_observation, seed=seed)  # fmt: skip
+                                            text_observation=self.text_observation, seed=seed,
+                                            group_size=self.group_size)  # fmt: skip
 
 
 def make_online_collector(

@@ -76,6 +76,8 @@ online:
   lr: 1.0e-4                          # fine-tuning μ_hindsight: at 1e-3 REINFORCE degrades it (README)
   gamma: 0.95                         # discount of the Monte-Carlo return
   baseline: mean                      # mean (batch mean) | value (a critic V(e) fitted to the returns) | none
+                                      # | loo (leave-one-out over the group_size rollouts of each episode)
+  group_size: 1                       # rollouts per training episode (loo needs >= 2; divides env.num_envs)
   normalize_advantage: true
   entropy_coeff: 0.01
   grad_clip: 1.0                      # max grad norm

@@ -5,10 +5,14 @@ own ``LossModule``, shaped like torchrl's (``_AcceptedKeys``, ``set_keys``, ``lo
 ``MemoryBCELoss`` line for line. Input: complete episodes, flat (``traj_format="cat"``, ``[N]``) or padded
 (``[B, T]`` with ``("collector", "mask")``); the return is ``G_t = Σ_k γ^k R_{t+k}`` within each episode.
 
-Baselines: ``"mean"`` (the batch's mean return), ``"none"``, or ``"value"``: a critic ``V(e_t)`` (any module writing
+Baselines: ``"mean"`` (the batch's mean return), ``"none"``, ``"value"``: a critic ``V(e_t)`` (any module writing
 ``state_value``, e.g. torchrl's ``ValueOperator``) fitted to ``G_t`` by ``loss_value`` (mean squared error) and
-subtracted, so a decision is credited with how much better its return was than usual *from that state*. Without
-it, a step late in a successful episode looks good whatever it decided.
+subtracted, so a decision is credited with how much better its return was than usual *from that state*, or
+``"loo"``: leave-one-out over rollouts of the same episode (RLOO). With ``MemoryControlEnv(group_size=K)`` each
+episode is played K times, and step t of one rollout is credited against the mean return-to-go at step t of the
+other rollouts of that episode (0 where one has already ended). They share the world and the instruction but
+not μ's decisions, so what an easy or a hard episode adds to every return cancels. A rollout whose partners are
+not in the batch falls back to the batch mean. ``"loo"`` needs flat (``traj_format="cat"``) input.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
-BASELINES = ("mean", "none", "value")
+BASELINES = ("mean", "none", "value", "loo")
 
 
 class MemoryReinforceLoss(LossModule):
@@ -36,7 +40,7 @@ class MemoryReinforceLoss(LossModule):
     Keyword Args:
         gamma: discount of the Monte-Carlo return.
         baseline: ``"mean"`` subtracts the batch's mean return; ``"none"`` subtracts nothing; ``"value"``
-            subtracts ``critic_network``'s ``V(e_t)``.
+            subtracts ``critic_network``'s ``V(e_t)``; ``"loo"`` the other rollouts' of the same episode.
         critic_network: the critic for ``baseline="value"`` (reads the actor's input, writes ``state_value``).
         normalize_advantage: divide advantages by their std (and centre them).
         entropy_coeff: weight of the entropy bonus.
@@ -62,6 +66,7 @@ class MemoryReinforceLoss(LossModule):
             done: the episode-end flag splitting the returns.
             value_target: where the Monte-Carlo return is written.
             value: the critic's output ``V(e_t)`` (``baseline="value"``).
+            group: the id shared by the rollouts of one episode (``baseline="loo"``).
         """
 
         action: NestedKey = "action"
@@ -69,6 +74,7 @@ class MemoryReinforceLoss(LossModule):
         done: NestedKey = ("next", "done")
         value_target: NestedKey = "return"
         value: NestedKey = "state_value"
+        group: NestedKey = "episode_group"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -81,7 +87,7 @@ class MemoryReinforceLoss(LossModule):
         actor_network: ProbabilisticTensorDictSequential,
         *,
         gamma: float = 0.99,
-        baseline: Literal["mean", "none", "value"] = "mean",
+        baseline: Literal["mean", "none", "value", "loo"] = "mean",
         critic_network: TensorDictModuleBase | None = None,
         normalize_advantage: bool = True,
         entropy_coeff: float = 0.0,
@@ -104,7 +110,8 @@ class MemoryReinforceLoss(LossModule):
     def in_keys(self) -> list[NestedKey]:
         # A live property, so set_keys(...) is always reflected (see torchrl-0.14 notes §1).
         keys = self.tensor_keys
-        return [*self.actor_network.in_keys, keys.action, keys.reward, keys.done]
+        group = [keys.group] if self.baseline == "loo" else []
+        return [*self.actor_network.in_keys, keys.action, keys.reward, keys.done, *group]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator: returns are Monte-Carlo
@@ -122,6 +129,10 @@ class MemoryReinforceLoss(LossModule):
             advantage = returns - value.detach()
         elif self.baseline == "mean":
             advantage = returns - returns.mean()
+        elif self.baseline == "loo":
+            advantage = returns - leave_one_out_baseline(
+                returns, tensordict.get(keys.done), tensordict.get(keys.group)
+            )
         else:
             advantage = returns
         if self.normalize_advantage and advantage.numel() > 1:
@@ -140,3 +151,31 @@ class MemoryReinforceLoss(LossModule):
         if loss_value is not None:
             out["loss_value"] = loss_value
         return out
+
+
+def leave_one_out_baseline(returns: torch.Tensor, done: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
+    """``b_t`` of every step of flat, complete episodes (``(N, 1)`` each, episodes delimited by ``done``): the mean
+    return-to-go at the same step t of the *other* episodes with the same ``group`` id (0 past one's end), or the
+    batch's mean return for an episode alone in its group."""
+    if returns.ndim != 2:
+        raise ValueError(
+            f"baseline='loo' needs flat (N, 1) episodes (traj_format='cat'), got {tuple(returns.shape)}"
+        )
+    done = done.reshape(-1)
+    if not done[-1]:
+        raise ValueError("baseline='loo' needs complete episodes: the batch must end with done")
+    ends = done.nonzero().squeeze(-1).tolist()
+    starts = [0, *(end + 1 for end in ends[:-1])]
+    lengths = [end + 1 - start for start, end in zip(starts, ends, strict=True)]
+    padded = torch.zeros(len(starts), max(lengths, default=0), dtype=returns.dtype)  # (episodes, T_max)
+    for row, (start, length) in enumerate(zip(starts, lengths, strict=True)):
+        padded[row, :length] = returns[start : start + length, 0]
+    groups = group.reshape(-1)[starts]  # each episode's id, read at its first step
+    same = groups[:, None] == groups[None, :]  # (episodes, episodes)
+    partners = same.sum(-1, keepdim=True) - 1  # other rollouts of the same episode
+    others = (same.to(returns.dtype) @ padded - padded) / partners.clamp_min(1)  # (episodes, T_max)
+    others = torch.where(partners > 0, others, returns.mean())
+    baseline = torch.empty_like(returns)
+    for row, (start, length) in enumerate(zip(starts, lengths, strict=True)):
+        baseline[start : start + length, 0] = others[row, :length]
+    return baseline

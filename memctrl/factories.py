@@ -43,6 +43,19 @@ def validate_config(cfg: DictConfig) -> None:
     _choice(cfg.logger.backend, LOGGER_BACKENDS, "logger.backend")
     _choice(cfg.online.baseline, BASELINES, "online.baseline")
     _choice(cfg.online.init, ("scratch", "offline", *LABELS), "online.init")
+    group, num_envs = cfg.online.group_size, cfg.env.num_envs
+    if not isinstance(group, int) or group < 1 or num_envs % group:
+        raise ValueError(
+            f"online.group_size={group!r} must be a positive int dividing env.num_envs={num_envs}"
+        )
+    if group > 1 and num_envs // group < len(cfg.subsets):
+        raise ValueError(
+            f"online.group_size={group} with env.num_envs={num_envs} gives {num_envs // group} groups of envs, "
+            f"fewer than the {len(cfg.subsets)} subsets (each group plays one subset): raise env.num_envs to "
+            f"{group * len(cfg.subsets)} or more"
+        )
+    if cfg.online.baseline == "loo" and group < 2:
+        raise ValueError("online.baseline=loo compares rollouts of one episode: set online.group_size >= 2")
     if cfg.online.init in LABELS and cfg.online.init != cfg.expert.labels and not cfg.offline.compare_labels:
         raise ValueError(
             f"online.init={cfg.online.init} starts from the head trained on {cfg.online.init} labels, which only "

@@ -213,10 +213,12 @@ def run_online(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
     seed = cfg.seed + first
     if cfg.collector.num_workers > 1 or cfg.collector.backend == "ray":
         env = MemoryEnvFactory(OmegaConf.to_container(cfg, resolve=True), list(cfg.subsets), "train",
-                               text_observation=cfg.collector.text_observation)  # fmt: skip
+                               text_observation=cfg.collector.text_observation,
+                               group_size=cfg.online.group_size)  # fmt: skip
     else:
         env = MemoryControlEnv.from_config(cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train",
-                                           text_observation=cfg.collector.text_observation, seed=seed)  # fmt: skip
+                                           text_observation=cfg.collector.text_observation, seed=seed,
+                                           group_size=cfg.online.group_size)  # fmt: skip
     collector = make_online_collector(
         env, actor, episodes_per_batch=cfg.online.episodes_per_batch, num_workers=cfg.collector.num_workers,
         sync=cfg.collector.sync, backend=cfg.collector.backend, seed=seed,

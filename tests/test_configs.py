@@ -53,6 +53,12 @@ def test_every_recipe_composes_over_the_default(recipe):
         ("eval.episodes=51", "eval.episodes=51: each BabyAI-EB eval split holds 50 episodes; .*\\[1, 50\\]"),
         ("online.init=warm", "online.init='warm' is not valid; choose one of \\['scratch', 'offline'"),
         ("online.init=hindsight offline.compare_labels=false", "online.init=hindsight starts from the head"),
+        (
+            "online.group_size=3 env.num_envs=8",
+            "online.group_size=3 must be a positive int dividing env.num_envs=8",
+        ),
+        ("online.group_size=4 env.num_envs=8", "gives 2 groups of envs, fewer than the 5 subsets"),
+        ("online.baseline=loo online.group_size=1", "set online.group_size >= 2"),
     ],
 )
 def test_bad_values_fail_naming_the_valid_choices(override, message):

@@ -122,3 +122,27 @@ def test_value_baseline_fits_a_critic_and_credits_decisions_against_it():
     assert all(g.abs().max() < 0.05 for g in _grads(loss.actor_network))
     with pytest.raises(ValueError, match="baseline='value' needs a critic_network"):
         MemoryReinforceLoss(make_memory_actor(MemoryHead(6)), baseline="value")
+
+
+def test_leave_one_out_baseline_credits_each_rollout_against_the_others_of_its_episode():
+    from losses.reinforce import leave_one_out_baseline
+
+    # Episode 7 played three times (returns-to-go [3, 2, 1], [1], [2, 1]) and episode 9 once.
+    returns = torch.tensor([3.0, 2.0, 1.0, 1.0, 2.0, 1.0, 5.0]).unsqueeze(-1)
+    done = torch.tensor([False, False, True, True, False, True, True]).unsqueeze(-1)
+    group = torch.tensor([7, 7, 7, 7, 7, 7, 9]).unsqueeze(-1)
+    baseline = leave_one_out_baseline(returns, done, group).squeeze(-1)
+    # Step t of a rollout: the mean of the other two at step t, counting 0 past an episode's end.
+    expected = [(1 + 2) / 2, (0 + 1) / 2, (0 + 0) / 2, (3 + 2) / 2, (3 + 1) / 2, (2 + 0) / 2]
+    torch.testing.assert_close(baseline[:6], torch.tensor(expected))
+    assert baseline[6].item() == pytest.approx(returns.mean().item())  # alone in its group: the batch mean
+    # Rollouts of one episode with equal returns give zero advantage, hence no gradient.
+    loss = MemoryReinforceLoss(make_memory_actor(MemoryHead(6, hidden_dim=8)), gamma=1.0, baseline="loo",
+                               normalize_advantage=False)  # fmt: skip
+    td = _episodes([[1.0, 2.0], [1.0, 2.0]])
+    td["episode_group"] = torch.ones(4, 1, dtype=torch.int64)
+    (loss(td)["loss_actor"]).backward()
+    assert all(torch.count_nonzero(g) == 0 for g in _grads(loss))
+    assert "episode_group" in loss.in_keys
+    with pytest.raises(ValueError, match="must end with done"):
+        leave_one_out_baseline(returns, torch.zeros_like(done), group)

@@ -123,3 +123,23 @@ def test_max_similarity_is_the_cosine_to_the_closest_kept_entry():
     assert sims[0] == -1.0 and sims[1] == 0.0 and sims[2] == pytest.approx(1.0)
     nothing = env.rollout(3, policy=make_gate("none"))
     assert (nothing["max_similarity"] == -1.0).all()
+
+
+def test_grouped_sub_episodes_replay_each_episode_with_a_shared_group_id():
+    env = _env(batch=4, group_size=2, seed=3)
+    rollout = env.rollout(12, policy=make_gate("complete"), break_when_any_done=False)
+    index, group = rollout["episode_index"][..., 0], rollout["episode_group"][..., 0]  # (B, T)
+    starts = torch.ones_like(rollout["next", "done"][..., 0])
+    starts[:, 1:] = rollout["next", "done"][:, :-1, 0]  # a step that follows an end starts an episode
+
+    def episodes(k):  # (index, group) of each episode sub-episode k started, in order
+        return [(int(index[k, t]), int(group[k, t])) for t in range(12) if starts[k, t]]
+
+    for first, second in ((0, 1), (2, 3)):  # a block's members play the same episodes, under the same ids
+        n = min(len(episodes(first)), len(episodes(second)))
+        assert n >= 2 and episodes(first)[:n] == episodes(second)[:n]
+    ids_a = {g for _, g in episodes(0) + episodes(1)}
+    ids_b = {g for _, g in episodes(2) + episodes(3)}
+    assert not ids_a & ids_b  # the two blocks' episodes never share an id
+    with pytest.raises(ValueError, match="group_size must be a positive int that divides the 3 sub-episodes"):
+        _env(batch=3, group_size=2)

@@ -66,6 +66,11 @@ class MemoryControlEnv(EnvBase):
         horizon: the most memory entries handed to the agent (``None``: unlimited).
         episodes: ``"sequential"`` plays episode 0, 1, 2, … across the batch (evaluation);
             ``"random"`` draws episode indices from a seeded generator (training).
+        group_size: with ``"random"``, sub-episodes ``k`` in blocks of ``group_size`` (``k // group_size``) play
+            the same sequence of episodes: the j-th episode of each member of a block is the same one. Every
+            observation carries ``episode_group``, an id shared by exactly those rollouts of one episode, so a
+            loss can compare them (``MemoryReinforceLoss(baseline="loo")``). The members of a block must be
+            envs of the same subset (``from_config`` arranges it).
         memory_rule: tell the embodied env what the context holds (BabyAI-EB's rule that one can only navigate
             to what one has seen); ``False`` hands it nothing and the rule is off.
         ask_agent_keep: compute ``agent_keep`` (one extra agent call per step; only μ_Simple needs it).
@@ -90,6 +95,7 @@ class MemoryControlEnv(EnvBase):
         *,
         horizon: int | None = None,
         episodes: Literal["sequential", "random"] = "random",
+        group_size: int = 1,
         memory_rule: bool = True,
         ask_agent_keep: bool = False,
         text_observation: bool = True,
@@ -103,19 +109,23 @@ class MemoryControlEnv(EnvBase):
         if not envs:
             raise ValueError("MemoryControlEnv needs at least one embodied env")
         batch = len(envs)
+        if not isinstance(group_size, int) or group_size < 1 or batch % group_size:
+            raise ValueError(
+                f"group_size must be a positive int that divides the {batch} sub-episodes, got {group_size!r}"
+            )
         super().__init__(batch_size=torch.Size([batch]))
         self.envs = list(envs)
         self.backbone = backbone
         self.banks = [MemoryBank(horizon) for _ in envs]
         self.episodes = episodes
+        self.group_size = group_size
         self.memory_rule = memory_rule
         self.ask_agent_keep = ask_agent_keep
         self.text_observation = text_observation
         self.success_weight = success_weight
         self.valid_weight = valid_weight
         self.valid_offset = valid_offset
-        self._rng = np.random.default_rng(seed)
-        self._next_episode = 0
+        self._set_seed(seed)
         dim = backbone.embedding_dim
         self._observations: list[dict[str, Any] | None] = [None] * batch
         self._responses: list[str] = [EMPTY_PLAN] * batch
@@ -129,6 +139,7 @@ class MemoryControlEnv(EnvBase):
         self._unit = [torch.zeros(dim) for _ in envs]  # the current embedding, unit norm
         self._agent_keep = [0.0] * batch
         self._episode_index = [0] * batch
+        self._episode_group = [0] * batch
         self._task_success = [0.0] * batch
         self._action_valid = [1.0] * batch
         self._descriptions = [""] * batch
@@ -142,6 +153,7 @@ class MemoryControlEnv(EnvBase):
             max_similarity=Unbounded((batch, 1)),
             agent_keep=Unbounded((batch, 1)),
             episode_index=Unbounded((batch, 1), dtype=torch.int64),
+            episode_group=Unbounded((batch, 1), dtype=torch.int64),
             task_success=Unbounded((batch, 1)),
             action_valid=Unbounded((batch, 1)),
             shape=(batch,),
@@ -160,6 +172,7 @@ class MemoryControlEnv(EnvBase):
         eval_set: str | Sequence[str] | None = None,
         split: str | None = None,
         episodes: Literal["sequential", "random"] | None = None,
+        group_size: int = 1,
         ask_agent_keep: bool = False,
         text_observation: bool = True,
         num_envs: int | None = None,
@@ -169,7 +182,8 @@ class MemoryControlEnv(EnvBase):
         """Build from a composed config (``cfg.env``, ``cfg.backbone``, ``cfg.memory``, ``cfg.reward``).
 
         Keyword arguments override the config: the subset (a list spreads the sub-episodes over several
-        subsets, round-robin), the split, the episode order, the batch size and the episode-order seed.
+        subsets, round-robin by block of ``group_size``), the split, the episode order, the batch size and the
+        episode-order seed.
         """
         from memctrl.backbones import make_backbone
         from memctrl.envs.factory import make_embodied_env
@@ -179,13 +193,15 @@ class MemoryControlEnv(EnvBase):
         eval_sets = [eval_set or cfg.env.eval_set] if isinstance(eval_set, str | None) else list(eval_set)
         num_envs = num_envs or cfg.env.num_envs
         envs = [
-            make_env(cfg.env, eval_set=eval_sets[k % len(eval_sets)], split=split) for k in range(num_envs)
+            make_env(cfg.env, eval_set=eval_sets[k // group_size % len(eval_sets)], split=split)
+            for k in range(num_envs)
         ]
         return cls(
             envs,
             backbone if backbone is not None else make_backbone(cfg.backbone),
             horizon=cfg.memory.horizon,
             episodes=episodes or ("sequential" if split == "eval" else "random"),
+            group_size=group_size,
             memory_rule=cfg.env.memory_rule,
             ask_agent_keep=ask_agent_keep,
             text_observation=text_observation,
@@ -203,7 +219,7 @@ class MemoryControlEnv(EnvBase):
         else:
             indices = list(range(self.batch_size[0]))
         for k in indices:
-            index = self._pick_episode(k)
+            index, self._episode_group[k] = self._pick_episode(k)
             self._observations[k] = self.envs[k].reset(episode_index=index)
             self.banks[k].clear()
             self._kept_units[k] = self._kept_units[k][:0]
@@ -270,17 +286,27 @@ class MemoryControlEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
-        self._next_episode = 0
+        self._next_episode = 0  # also the next fresh episode_group id
+        self._block_draws: dict[int, list[tuple[int, int]]] = {}  # block -> its (episode index, group id)s
+        self._resets = [0] * len(
+            self.envs
+        )  # episodes started per sub-episode: its place in its block's draws
 
     # -- helpers ---------------------------------------------------------------------------------------------
 
-    def _pick_episode(self, k: int) -> int:
+    def _pick_episode(self, k: int) -> tuple[int, int]:
+        """``(episode index, episode_group id)`` of sub-episode ``k``'s next episode."""
         n = int(self.envs[k].number_of_episodes)
-        if self.episodes == "random":
-            return int(self._rng.integers(n))
-        index = self._next_episode % n
-        self._next_episode += 1
-        return index
+        if self.episodes == "sequential":
+            index = self._next_episode % n
+            self._next_episode += 1
+            return index, self._next_episode - 1
+        draws = self._block_draws.setdefault(k // self.group_size, [])
+        j, self._resets[k] = self._resets[k], self._resets[k] + 1
+        if j == len(draws):  # the first member of the block to reach its j-th episode draws it
+            draws.append((int(self._rng.integers(n)), self._next_episode))
+            self._next_episode += 1
+        return draws[j]
 
     def _refresh(self, indices: Sequence[int]) -> None:
         """One batched agent call for the sub-episodes in ``indices``: responses, embeddings, gate inputs."""
@@ -313,6 +339,7 @@ class MemoryControlEnv(EnvBase):
             "max_similarity": _column(self._max_similarity),
             "agent_keep": _column(self._agent_keep),
             "episode_index": _column(self._episode_index, torch.int64),
+            "episode_group": _column(self._episode_group, torch.int64),
             "task_success": _column(self._task_success),
             "action_valid": _column(self._action_valid),
         }
