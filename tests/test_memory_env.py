@@ -143,3 +143,25 @@ def test_grouped_sub_episodes_replay_each_episode_with_a_shared_group_id():
     assert not ids_a & ids_b  # the two blocks' episodes never share an id
     with pytest.raises(ValueError, match="group_size must be a positive int that divides the 3 sub-episodes"):
         _env(batch=3, group_size=2)
+
+
+def test_collected_groups_feed_the_leave_one_out_baseline():
+    from losses import MemoryReinforceLoss
+
+    actor = make_memory_actor(MemoryHead(8, hidden_dim=4))
+    collector = make_online_collector(_env(batch=4, group_size=2), actor, episodes_per_batch=8)
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    done = batch["next", "done"].squeeze(-1)
+    firsts = torch.cat([torch.tensor([0]), done.nonzero().squeeze(-1)[:-1] + 1])
+    groups = batch["episode_group"].squeeze(-1)[firsts]
+    assert groups.unique().numel() < groups.numel()  # some episodes were played twice in this batch
+    # CountingEnv's rewards ignore the memory, so rollouts of one episode earn the same returns: against each
+    # other their advantage is 0 and μ gets no gradient, while the batch-mean baseline credits episode length.
+    for baseline, moved in (("loo", False), ("mean", True)):
+        actor.zero_grad()
+        loss = MemoryReinforceLoss(actor, baseline=baseline, gamma=0.9, normalize_advantage=False)
+        loss(batch.clone())["loss_actor"].backward()
+        assert any(p.grad.abs().sum() > 0 for p in actor.parameters()) == moved, baseline
