@@ -94,6 +94,7 @@ collector:
 eval:
   methods: [none, complete, simple, head_offline, head_rl, random_offline, random_rl, novelty]
   episodes: 50                        # eval episodes per subset
+  split: eval                         # eval | val (BabyAI-EB's held-out split, for choosing settings)
   num_envs: 10                        # sub-episodes per batch
   novelty_threshold: 0.9              # cosine similarity below which an observation counts as new
   horizons: []                        # extra horizons for the sweep (null = unlimited); [] = no sweep

@@ -2,7 +2,8 @@
 
 ``python -m memctrl.evaluate output_dir=runs/x`` evaluates the heads saved under ``runs/x/heads`` and every
 baseline, and writes ``runs/x/evaluate/results.{json,md}`` (the training run's own ``results.json`` is left as it
-is); ``'eval.methods=[none,head_rl]'`` or ``memory.horizon=8`` narrow or change it. Methods already evaluated at a
+is); ``'eval.methods=[none,head_rl]'`` or ``memory.horizon=8`` narrow or change it, and ``eval.split=val`` plays
+BabyAI-EB's held-out validation split instead (into ``runs/x/evaluate_val/``). Methods already evaluated at a
 horizon are read back from ``runs/x/eval/``. The same functions serve the ``eval`` stage of ``memctrl.train``.
 """
 
@@ -51,7 +52,7 @@ def evaluate_gate(
             cfg,
             backbone=backbone,
             eval_set=subset,
-            split="eval",
+            split=cfg.eval.split,
             episodes="sequential",
             ask_agent_keep=ask_agent_keep,
             num_envs=min(cfg.eval.num_envs, num_episodes),
@@ -60,7 +61,7 @@ def evaluate_gate(
         if num_episodes > available:
             env.close()
             raise ValueError(
-                f"eval.episodes={num_episodes} but the {subset!r} eval split holds {available} episodes; "
+                f"eval.episodes={num_episodes} but the {subset!r} {cfg.eval.split} split holds {available} episodes; "
                 f"choose eval.episodes in [1, {available}]"
             )
         subset_dir = None if results_dir is None else results_dir / subset / "results"
@@ -121,7 +122,10 @@ def main(cfg: DictConfig) -> None:
     from memctrl.train import evaluate_methods, validate_config
 
     validate_config(cfg)
-    evaluate_methods(cfg, report_dir=Path(cfg.output_dir) / "evaluate")
+    split = cfg.eval.split
+    evaluate_methods(
+        cfg, report_dir=Path(cfg.output_dir) / ("evaluate" if split == "eval" else f"evaluate_{split}")
+    )
 
 
 if __name__ == "__main__":

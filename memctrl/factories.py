@@ -71,6 +71,7 @@ def validate_config(cfg: DictConfig) -> None:
         _choice(subset, SUBSETS, "subsets[...]")
     for method in cfg.eval.methods:
         _choice(method, METHODS, "eval.methods[...]")
+    _choice(cfg.eval.split, ("eval", "val") if cfg.env.kind == "babyai_eb" else ("eval",), "eval.split")
     if cfg.env.kind == "babyai_eb" and not 1 <= cfg.eval.episodes <= EVAL_EPISODES:
         raise ValueError(
             f"eval.episodes={cfg.eval.episodes}: each BabyAI-EB eval split holds {EVAL_EPISODES} episodes; "

@@ -66,7 +66,8 @@ def plot_sweep(sweep: dict[str, dict[str, dict]], path: Path) -> Path:
 def write_results(results: dict[str, Any], output_dir: Path, subsets: Sequence[str]) -> None:
     """Write ``results.json`` and ``results.md`` (plus ``sweep.png`` when there is a sweep)."""
     atomic_write_text(output_dir / "results.json", json.dumps(results, indent=2))  # never half a file
-    text = ["# MemCtrl results", "", "Success (%) on the eval split, kept % of steps, invalid actions per episode,",
+    split = results.get("config", {}).get("eval", {}).get("split", "eval")
+    text = ["# MemCtrl results", "", f"Success (%) on the {split} split, kept % of steps, invalid actions per episode,",
             "and W = success · (1 − kept%/100) (%).", "", results_table(results["methods"], subsets)]  # fmt: skip
     if "sweep" in results:
         text += ["", "## Horizon sweep (average success, %)", "", sweep_table(results["sweep"])]

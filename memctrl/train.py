@@ -337,6 +337,7 @@ def evaluate_methods(
 def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Path) -> dict[str, dict]:
     """Every method at ``cfg.memory.horizon``; each method's summary is saved as it finishes (resumable)."""
     tag = "unlimited" if cfg.memory.horizon is None else f"h{cfg.memory.horizon}"
+    tag = tag if cfg.eval.split == "eval" else f"{cfg.eval.split}_{tag}"
     out: dict[str, dict] = {}
     # random_* copies a head's keep rate, so the heads go first.
     for method in sorted(methods, key=lambda m: m.startswith("random_")):

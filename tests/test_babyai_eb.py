@@ -64,7 +64,7 @@ def test_subsets_and_bad_arguments():
     assert SUBSETS == ("base", "common_sense", "complex_instruction", "spatial", "long_horizon")
     with pytest.raises(ValueError, match="long_horizon"):
         BabyAIEBEnv("visual_appearance")
-    with pytest.raises(ValueError, match="'eval', 'train'"):
+    with pytest.raises(ValueError, match="'eval', 'train', 'val'"):
         BabyAIEBEnv("base", split="test")
 
 
@@ -75,7 +75,20 @@ def test_episode_counts_disjoint_seed_ranges_and_order_wrap_around():
     for seed in (0, 1):
         evals = {episode_seed(seed, s, "eval", i) for s in SUBSETS for i in range(EVAL_EPISODES)}
         trains = {episode_seed(seed, s, "train", i) for s in SUBSETS for i in range(train.number_of_episodes)}
+        vals = {episode_seed(seed, s, "val", i) for s in SUBSETS for i in range(EVAL_EPISODES)}
         assert not evals & trains and len(evals) == len(SUBSETS) * EVAL_EPISODES
+        assert not vals & (evals | trains) and len(vals) == len(evals)
+    # The eval and train seeds are those from before the val split was added: results stay comparable.
+    assert episode_seed(0, "base", "eval", 3) == 3 and episode_seed(0, "base", "train", 3) == 1_000_003
+    assert episode_seed(1, "spatial", "eval", 0) == 16_000_000
+    val = BabyAIEBEnv("base", split="val", render=False)
+    assert val.number_of_episodes == EVAL_EPISODES
+    val.reset(0)
+    evaluation = BabyAIEBEnv("base", render=False)
+    evaluation.reset(0)
+    assert val.episode_language_instruction != evaluation.episode_language_instruction or (
+        val.last_observation["description"] != evaluation.last_observation["description"]
+    )  # another world
     env = BabyAIEBEnv("spatial", render=False)
     assert [env.reset() is not None and env.current_episode_index for _ in range(3)] == [0, 1, 2]
     env.reset(EVAL_EPISODES - 1)

@@ -59,6 +59,8 @@ def test_every_recipe_composes_over_the_default(recipe):
         ),
         ("online.group_size=4 env.num_envs=8", "gives 2 groups of envs, fewer than the 5 subsets"),
         ("online.baseline=loo online.group_size=1", "set online.group_size >= 2"),
+        ("eval.split=test", "eval.split='test' is not valid; choose one of \\['eval', 'val'\\]"),
+        ("env.kind=eb_alfred eval.split=val", "eval.split='val' is not valid; choose one of \\['eval'\\]"),
     ],
 )
 def test_bad_values_fail_naming_the_valid_choices(override, message):

@@ -154,6 +154,13 @@ def test_python_m_memctrl_evaluate_reports_beside_the_run(toy_run):
     assert (
         set(json.loads((out / "results.json").read_text())["methods"]) == METHODS
     )  # the run's own file is kept
+    # The held-out validation split: other episodes, reported apart, cached apart.
+    proc = subprocess.run([*cmd, "eval.split=val"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    val = json.loads((out / "evaluate_val" / "results.json").read_text())
+    assert val["config"]["eval"]["split"] == "val" and set(val["methods"]) == {"none", "head_rl"}
+    assert (out / "eval" / "val_h8" / "none.json").is_file()
+    assert "on the val split" in (out / "evaluate_val" / "results.md").read_text()
 
 
 def test_parallel_expert_and_eval_workers_reproduce_one_process(toy_run, tmp_path):

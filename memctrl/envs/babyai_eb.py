@@ -9,8 +9,9 @@ Subsets (``eval_set``): ``base`` (one goal), ``common_sense`` (the target named 
 ``complex_instruction`` (a condition settled by what the agent sees, plus a distracting note), ``spatial``
 (relative to another object or to the starting view, after a first goal elsewhere) and ``long_horizon``
 (3-4 goals in sequence). ``split="eval"``: a fixed list of ``EVAL_EPISODES`` seeded episodes per subset;
-``split="train"``: ``TRAIN_EPISODES`` episodes from a disjoint range of world seeds. The same ``seed`` and
-episode index always give the same episode, images included.
+``split="train"``: ``TRAIN_EPISODES`` episodes from a disjoint range of world seeds; ``split="val"``: another
+``EVAL_EPISODES`` per subset, disjoint from both, held out for choosing settings so that the eval split is not
+used for it. The same ``seed`` and episode index always give the same episode, images included.
 
 Skills (``language_skill_set``, in this order; names are unique because every object and door has a unique
 colour+type): ``navigate to the {color} {type}`` for every object and door, ``pick up the {color} {type}`` for
@@ -69,7 +70,9 @@ from memctrl.envs.babyai_tasks import OBJECT_TYPES, Task
 from memctrl.envs.babyai_worlds import Reject, generate
 
 SUBSETS = ("base", "common_sense", "complex_instruction", "spatial", "long_horizon")
-SPLITS = ("eval", "train")
+SPLITS = ("eval", "train", "val")
+_SEED_SPLITS = ("eval", "train")  # the seed layout predates "val", which lives inside eval's range (below)
+VAL_OFFSET = 500_000  # val episode i has eval's world seed base + VAL_OFFSET + i: no eval or train seed
 EVAL_EPISODES = 50
 TRAIN_EPISODES = 10_000
 MAX_STEPS = 30  # EmbodiedBench's _max_episode_steps
@@ -115,9 +118,10 @@ class BabyAIEBLevel(RoomGridLevel):
 
 
 def episode_seed(seed: int, subset: str, split: str, index: int) -> int:
-    """The minigrid world seed of one episode; eval and train draw from disjoint ranges."""
-    base = ((seed * len(SUBSETS) + SUBSETS.index(subset)) * len(SPLITS) + SPLITS.index(split)) * 10**6
-    return base + index
+    """The minigrid world seed of one episode; eval, train and val draw from disjoint ranges."""
+    row = _SEED_SPLITS.index("eval" if split == "val" else split)
+    base = ((seed * len(SUBSETS) + SUBSETS.index(subset)) * len(_SEED_SPLITS) + row) * 10**6
+    return base + (VAL_OFFSET if split == "val" else 0) + index
 
 
 class BabyAIEBEnv:
@@ -125,7 +129,8 @@ class BabyAIEBEnv:
 
     Args:
         eval_set: one of ``SUBSETS``.
-        split: ``"eval"`` (``EVAL_EPISODES`` fixed episodes) or ``"train"`` (``TRAIN_EPISODES``).
+        split: ``"eval"`` (``EVAL_EPISODES`` fixed episodes), ``"train"`` (``TRAIN_EPISODES``) or ``"val"``
+            (``EVAL_EPISODES`` held-out episodes for choosing settings).
         seed: selects the episode lists; the same seed and index give the same episode.
         resolution: side of ``head_rgb`` in pixels.
         render: whether observations carry ``head_rgb`` (off for the CPU planner pipeline: it is the slow part).
@@ -158,7 +163,7 @@ class BabyAIEBEnv:
             raise ValueError(f"resolution={resolution!r} must be at least 7 pixels (one per view cell)")
         self.eval_set, self.split, self.seed = eval_set, split, seed
         self.resolution, self.render = resolution, render
-        self.number_of_episodes = EVAL_EPISODES if split == "eval" else TRAIN_EPISODES
+        self.number_of_episodes = TRAIN_EPISODES if split == "train" else EVAL_EPISODES
         self.world = BabyAIEBLevel(eval_set)
         self.current_episode_index = -1
         self.language_skill_set: list[str] = []

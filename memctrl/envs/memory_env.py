@@ -200,7 +200,7 @@ class MemoryControlEnv(EnvBase):
             envs,
             backbone if backbone is not None else make_backbone(cfg.backbone),
             horizon=cfg.memory.horizon,
-            episodes=episodes or ("sequential" if split == "eval" else "random"),
+            episodes=episodes or ("random" if split == "train" else "sequential"),
             group_size=group_size,
             memory_rule=cfg.env.memory_rule,
             ask_agent_keep=ask_agent_keep,
