@@ -286,7 +286,9 @@ class MemoryControlEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
-        self._next_episode = 0  # also the next fresh episode_group id
+        self._next_episode = 0
+        # episode_group ids: the seed in the high bits, so that worker processes (seeded apart) never share one.
+        self._group_base = (0 if seed is None else int(seed) % 2**31) << 32
         self._block_draws: dict[int, list[tuple[int, int]]] = {}  # block -> its (episode index, group id)s
         self._resets = [0] * len(
             self.envs
@@ -300,11 +302,11 @@ class MemoryControlEnv(EnvBase):
         if self.episodes == "sequential":
             index = self._next_episode % n
             self._next_episode += 1
-            return index, self._next_episode - 1
+            return index, self._group_base + self._next_episode - 1
         draws = self._block_draws.setdefault(k // self.group_size, [])
         j, self._resets[k] = self._resets[k], self._resets[k] + 1
         if j == len(draws):  # the first member of the block to reach its j-th episode draws it
-            draws.append((int(self._rng.integers(n)), self._next_episode))
+            draws.append((int(self._rng.integers(n)), self._group_base + self._next_episode))
             self._next_episode += 1
         return draws[j]
 
