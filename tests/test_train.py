@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -209,3 +211,17 @@ def test_rl_from_the_hindsight_head_with_a_critic_resumes_both(tmp_path):
     (tmp_path / "state.json").unlink()  # forget that the stages finished; the checkpoints stay
     train(toy(tmp_path, *overrides, "online.iterations=2"))
     assert torch.load(tmp_path / "checkpoints" / "online.pt", weights_only=True)["step"] == 2
+
+
+def test_online_stage_with_the_leave_one_out_baseline(toy_run, tmp_path):
+    out, _ = toy_run
+    run = tmp_path / "loo"
+    shutil.copytree(out, run)  # the toy run's expert and offline stages, then a fresh online stage
+    cfg = toy(run, "stage=online", "restart_stage=online", "online.baseline=loo", "online.group_size=2",
+              "subsets=[base,spatial]", "online.init=scratch")  # fmt: skip
+    (run / "heads" / "rl" / "model.safetensors").unlink()
+    train(cfg)  # through train.py's env (grouped) and loss (loo)
+    MemoryHead.from_pretrained(run / "heads" / "rl")
+    rows = (run / "logs" / "memctrl" / "scalars" / "train" / "rl_grad_norm.csv").read_text().splitlines()
+    norms = [float(row.split(",")[1]) for row in rows[-cfg.online.iterations :]]  # this run's rows
+    assert len(rows) >= 2 * cfg.online.iterations and all(n > 0 and math.isfinite(n) for n in norms)
