@@ -130,6 +130,11 @@ class MemoryReinforceLoss(LossModule):
         elif self.baseline == "mean":
             advantage = returns - returns.mean()
         elif self.baseline == "loo":
+            if keys.group not in tensordict.keys(include_nested=True):
+                raise KeyError(
+                    f"baseline='loo' reads {keys.group!r}, the id shared by rollouts of one episode: collect with "
+                    f"MemoryControlEnv(group_size > 1) (online.group_size), or set_keys(group=...)"
+                )
             advantage = returns - leave_one_out_baseline(
                 returns, tensordict.get(keys.done), tensordict.get(keys.group)
             )

@@ -144,5 +144,7 @@ def test_leave_one_out_baseline_credits_each_rollout_against_the_others_of_its_e
     (loss(td)["loss_actor"]).backward()
     assert all(torch.count_nonzero(g) == 0 for g in _grads(loss))
     assert "episode_group" in loss.in_keys
+    with pytest.raises(KeyError, match="collect with MemoryControlEnv\\(group_size > 1\\)"):
+        loss(_episodes([[1.0], [2.0]]))
     with pytest.raises(ValueError, match="must end with done"):
         leave_one_out_baseline(returns, torch.zeros_like(done), group)

@@ -141,6 +141,8 @@ def test_grouped_sub_episodes_replay_each_episode_with_a_shared_group_id():
     ids_a = {g for _, g in episodes(0) + episodes(1)}
     ids_b = {g for _, g in episodes(2) + episodes(3)}
     assert not ids_a & ids_b  # the two blocks' episodes never share an id
+    check_env_specs(_env(batch=4, group_size=2))
+    assert "episode_group" not in _env(batch=4).reset().keys()  # ungrouped envs do not pay for the column
     other = _env(batch=4, group_size=2, seed=4).rollout(3, policy=make_gate("complete"))
     assert not set(other["episode_group"].reshape(-1).tolist()) & (ids_a | ids_b)  # nor do envs seeded apart
     with pytest.raises(ValueError, match="group_size must be a positive int that divides the 3 sub-episodes"):

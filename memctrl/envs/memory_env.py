@@ -67,9 +67,9 @@ class MemoryControlEnv(EnvBase):
         episodes: ``"sequential"`` plays episode 0, 1, 2, … across the batch (evaluation);
             ``"random"`` draws episode indices from a seeded generator (training).
         group_size: with ``"random"``, sub-episodes ``k`` in blocks of ``group_size`` (``k // group_size``) play
-            the same sequence of episodes: the j-th episode of each member of a block is the same one. Every
-            observation carries ``episode_group``, an id shared by exactly those rollouts of one episode, so a
-            loss can compare them (``MemoryReinforceLoss(baseline="loo")``). The members of a block must be
+            the same sequence of episodes: the j-th episode of each member of a block is the same one. With
+            ``group_size > 1`` every observation carries ``episode_group``, an id shared by exactly those
+            rollouts of one episode, so a loss can compare them (``MemoryReinforceLoss(baseline="loo")``). The members of a block must be
             envs of the same subset (``from_config`` arranges it).
         memory_rule: tell the embodied env what the context holds (BabyAI-EB's rule that one can only navigate
             to what one has seen); ``False`` hands it nothing and the rule is off.
@@ -153,13 +153,14 @@ class MemoryControlEnv(EnvBase):
             max_similarity=Unbounded((batch, 1)),
             agent_keep=Unbounded((batch, 1)),
             episode_index=Unbounded((batch, 1), dtype=torch.int64),
-            episode_group=Unbounded((batch, 1), dtype=torch.int64),
             task_success=Unbounded((batch, 1)),
             action_valid=Unbounded((batch, 1)),
             shape=(batch,),
         )
         if text_observation:
             self.observation_spec["description"] = NonTensor(shape=(batch,), example_data="")
+        if group_size > 1:  # only the leave-one-out baseline reads it; one column less costs less
+            self.observation_spec["episode_group"] = Unbounded((batch, 1), dtype=torch.int64)
         self.action_spec = Binary(n=1, shape=(batch, 1), dtype=torch.float32)
         self.reward_spec = Unbounded((batch, 1))
 
@@ -341,12 +342,13 @@ class MemoryControlEnv(EnvBase):
             "max_similarity": _column(self._max_similarity),
             "agent_keep": _column(self._agent_keep),
             "episode_index": _column(self._episode_index, torch.int64),
-            "episode_group": _column(self._episode_group, torch.int64),
             "task_success": _column(self._task_success),
             "action_valid": _column(self._action_valid),
         }
         if self.text_observation:
             out["description"] = NonTensorStack(*self._descriptions)
+        if self.group_size > 1:
+            out["episode_group"] = _column(self._episode_group, torch.int64)
         return TensorDict(out, batch_size=self.batch_size)
 
 
