@@ -206,11 +206,16 @@ class ExpertBuffer:
                 f"no expert buffer under {directory}: expected {directory / 'buffer'} written by ExpertBuffer.save; "
                 "run the 'expert' stage first (stage=expert)"
             )
-        on_disk = cls(directory, **kwargs)
+        # The files' own row count (the capacity they were written with) and the rows in use.
+        meta = json.loads((directory / "buffer" / "meta.json").read_text())
+        capacity = next(iter(v["shape"][0] for v in meta.values() if isinstance(v, dict) and "shape" in v))
+        rows = json.loads((directory / "buffer" / "storage_metadata.json").read_text())["len"]
+        kwargs.pop("capacity", None)
+        on_disk = cls(directory, capacity=capacity, **kwargs)
         on_disk.storage.loads(directory / "buffer")
         if not in_memory:
             return on_disk
-        buffer = cls(directory, in_memory=True, **kwargs)
+        buffer = cls(directory, in_memory=True, capacity=max(1, rows), **kwargs)
         buffer.buffer.extend(on_disk.storage[: len(on_disk)])
         return buffer
 

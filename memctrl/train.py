@@ -116,11 +116,13 @@ def run_expert(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) ->
               for i, subset in enumerate(cfg.subsets) for c, first in enumerate(range(0, n, size))]  # fmt: skip
     missing = [job for job in chunks if not job[-1].is_file()]
     run_jobs(cfg, collect_expert_chunk, missing, backbone)
-    buffer = ExpertBuffer(directory, label_key=f"label_{cfg.expert.labels}", seed=cfg.seed)
+    loaded = [load_checkpoint(path, "expert") for *_, path in chunks]
+    # Sized to the samples collected: memmap storage writes its whole capacity to disk.
+    buffer = ExpertBuffer(directory, capacity=max(1, sum(len(c["rows"]) for c in loaded)),
+                          label_key=f"label_{cfg.expert.labels}", seed=cfg.seed)  # fmt: skip
     (directory / "texts.jsonl").unlink(missing_ok=True)
     per_subset: dict[str, list[dict]] = {}
-    for *_, path in chunks:
-        chunk = load_checkpoint(path, "expert")
+    for chunk in loaded:
         data = TensorDict(chunk["data"], batch_size=[len(chunk["rows"])])
         buffer.extend(data, chunk["rows"])
         per_subset.setdefault(chunk["subset"], []).append(chunk["stats"])

@@ -124,6 +124,10 @@ def test_collection_embeds_with_the_student_and_labels_every_step(tmp_path):
     assert len(rows) == 19 and rows[0]["action"] == "turn left"
 
 
+def rows_of(data):
+    return [{"step": int(step)} for step in data["step"].reshape(-1)]
+
+
 def test_buffer_balances_classes_and_survives_a_reload(tmp_path):
     buffer, data, _ = _collect(tmp_path)
     counts = buffer.balance()
@@ -135,6 +139,12 @@ def test_buffer_balances_classes_and_survives_a_reload(tmp_path):
     torch.testing.assert_close(loaded.storage[: len(loaded)]["embedding_paper"], data["embedding_paper"])
     loaded.balance()
     assert abs(torch.cat([loaded.sample()["label"] for _ in range(10)]).mean().item() - 0.5) < 0.05
+    small = ExpertBuffer(tmp_path / "small", capacity=len(data), label_key="label_paper")
+    small.extend(data, rows_of(data))
+    small.save()  # files sized to the samples; load reads their capacity back
+    reloaded = ExpertBuffer.load(tmp_path / "small", batch_size=8)
+    assert len(reloaded) == len(data) and reloaded.capacity == len(data)
+    torch.testing.assert_close(reloaded.storage[: len(reloaded)]["label_paper"], data["label_paper"])
     in_memory = ExpertBuffer.load(tmp_path / "expert", batch_size=400, in_memory=True)
     torch.testing.assert_close(
         in_memory.storage[: len(in_memory)]["embedding_paper"], data["embedding_paper"]

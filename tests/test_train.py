@@ -60,6 +60,10 @@ def test_toy_run_leaves_heads_buffer_logs_and_state(toy_run):
     for name in ("offline", "offline_hindsight", "rl"):
         MemoryHead.from_pretrained(out / "heads" / name)
     assert (out / "expert" / "buffer" / "storage_metadata.json").is_file()
+    # The memmap files hold the samples collected, not a fixed capacity (which would cost ~0.5 GB a run).
+    samples = json.loads((out / "expert" / "stats.json").read_text())["samples"]
+    meta = json.loads((out / "expert" / "buffer" / "meta.json").read_text())
+    assert meta["embedding_paper"]["shape"] == [samples, 336]
     assert json.loads((out / "state.json").read_text())["done"] == ["expert", "offline", "online", "eval"]
     scalars = out / "logs" / "memctrl" / "scalars"
     assert (scalars / "train" / "offline_loss.csv").is_file() or any(scalars.rglob("*offline_loss*"))
