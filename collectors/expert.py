@@ -43,10 +43,10 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 from tqdm import tqdm
 
+from memctrl.backbones.encoder import parse_skill
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
 
 LABEL_RULES = ("paper", "hindsight")
-_TARGET = re.compile(r"^(?:navigate to|pick up|open|go through) the (\w+ \w+)$")
 
 
 class FallibleExpert:
@@ -83,8 +83,7 @@ class FallibleExpert:
 
 def action_target(action: str) -> str | None:
     """The object an action names (``"navigate to the red ball"`` → ``"red ball"``), if any."""
-    match = _TARGET.match(action)
-    return match.group(1) if match else None
+    return parse_skill(action)[1]
 
 
 def label_episode(
@@ -208,7 +207,7 @@ class ExpertBuffer:
             )
         # The files' own row count (the capacity they were written with) and the rows in use.
         meta = json.loads((directory / "buffer" / "meta.json").read_text())
-        capacity = next(iter(v["shape"][0] for v in meta.values() if isinstance(v, dict) and "shape" in v))
+        capacity = next(v["shape"][0] for v in meta.values() if isinstance(v, dict) and "shape" in v)
         rows = json.loads((directory / "buffer" / "storage_metadata.json").read_text())["len"]
         kwargs.pop("capacity", None)
         on_disk = cls(directory, capacity=capacity, **kwargs)

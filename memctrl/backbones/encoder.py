@@ -37,7 +37,7 @@ HASH_BUCKETS = 64
 _PAIR = re.compile(r"\b(" + "|".join(COLORS) + r") (" + "|".join(TYPES) + r")s?\b")
 _WORD = re.compile(r"[a-z]+")
 SKILL_KINDS = ("navigate to", "pick up", "put down", "open", "turn left", "turn right", "go through")
-_SKILL = re.compile(r"^(" + "|".join(SKILL_KINDS) + r")(?: the (\w+ \w+))?")
+_SKILL = re.compile(r"^(" + "|".join(SKILL_KINDS) + r")(?: the (\w+ \w+)| the object in hand)?$")
 N_CONTEXT_FEATURES = 24 + 24 + 1 + 1
 N_ACTION_FEATURES = len(SKILL_KINDS) + 1 + 3
 N_FEATURES = (
@@ -53,7 +53,8 @@ def _pair_index(color: str, kind: str) -> int:
 
 def parse_skill(action: str | None) -> tuple[str | None, str | None]:
     """``(kind, target)`` of a BabyAI-EB skill name (``"go through the red door"`` → ``("go through", "red
-    door")``); ``(None, None)`` for no action or an unknown one."""
+    door")``, ``"put down the object in hand"`` → ``("put down", None)``); ``(None, None)`` for no action or any
+    other text."""
     match = _SKILL.match(action or "")
     return (match.group(1), match.group(2)) if match else (None, None)
 
