@@ -169,18 +169,18 @@ def leave_one_out_baseline(returns: torch.Tensor, done: torch.Tensor, group: tor
     done = done.reshape(-1)
     if not done[-1]:
         raise ValueError("baseline='loo' needs complete episodes: the batch must end with done")
-    ends = done.nonzero().squeeze(-1).tolist()
-    starts = [0, *(end + 1 for end in ends[:-1])]
-    lengths = [end + 1 - start for start, end in zip(starts, ends, strict=True)]
-    padded = torch.zeros(len(starts), max(lengths, default=0), dtype=returns.dtype)  # (episodes, T_max)
-    for row, (start, length) in enumerate(zip(starts, lengths, strict=True)):
-        padded[row, :length] = returns[start : start + length, 0]
+    episode = torch.cat(
+        [done.new_zeros(1, dtype=torch.long), done[:-1].long().cumsum(0)]
+    )  # (N,) episode of a step
+    starts = torch.cat(
+        [done.new_zeros(1, dtype=torch.long), done[:-1].nonzero().squeeze(-1) + 1]
+    )  # (episodes,)
+    t = torch.arange(done.numel()) - starts[episode]  # (N,) step within its episode
+    padded = returns.new_zeros(len(starts), int(t.max()) + 1)  # (episodes, T_max), 0 past an episode's end
+    padded[episode, t] = returns[:, 0]
     groups = group.reshape(-1)[starts]  # each episode's id, read at its first step
     same = groups[:, None] == groups[None, :]  # (episodes, episodes)
     partners = same.sum(-1, keepdim=True) - 1  # other rollouts of the same episode
     others = (same.to(returns.dtype) @ padded - padded) / partners.clamp_min(1)  # (episodes, T_max)
     others = torch.where(partners > 0, others, returns.mean())
-    baseline = torch.empty_like(returns)
-    for row, (start, length) in enumerate(zip(starts, lengths, strict=True)):
-        baseline[start : start + length, 0] = others[row, :length]
-    return baseline
+    return others[episode, t].unsqueeze(-1)  # (N, 1)
