@@ -16,7 +16,7 @@ worlds) and a planner stand-in instead of EB-ALFRED/EB-Habitat and a 7B MLLM; on
 agent step, so the gate sees every observation; a second offline head on hindsight labels is our addition.
 
 Run:
-    python -m memctrl.train                                   # the CPU default (about 1½ minutes on 2 cores)
+    python -m memctrl.train                                   # the CPU default (about 2 minutes on 2 cores)
     python -m memctrl.train --config-name toy                 # everything in seconds
     python -m memctrl.train backbone.kind=hf backbone.model=Qwen/Qwen2.5-VL-7B-Instruct \
         backbone.dtype=bfloat16 backbone.device=cuda env.render=true      # a real MLLM on a GPU

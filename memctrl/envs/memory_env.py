@@ -69,8 +69,8 @@ class MemoryControlEnv(EnvBase):
         group_size: with ``"random"``, sub-episodes ``k`` in blocks of ``group_size`` (``k // group_size``) play
             the same sequence of episodes: the j-th episode of each member of a block is the same one. With
             ``group_size > 1`` every observation carries ``episode_group``, an id shared by exactly those
-            rollouts of one episode, so a loss can compare them (``MemoryReinforceLoss(baseline="loo")``). The members of a block must be
-            envs of the same subset (``from_config`` arranges it).
+            rollouts of one episode, so a loss can compare them (``MemoryReinforceLoss(baseline="loo")``). The
+            members of a block must be envs of the same subset (``from_config`` arranges it).
         memory_rule: tell the embodied env what the context holds (BabyAI-EB's rule that one can only navigate
             to what one has seen); ``False`` hands it nothing and the rule is off.
         ask_agent_keep: compute ``agent_keep`` (one extra agent call per step; only μ_Simple needs it).
@@ -291,9 +291,8 @@ class MemoryControlEnv(EnvBase):
         # episode_group ids: the seed in the high bits, so that worker processes (seeded apart) never share one.
         self._group_base = (0 if seed is None else int(seed) % 2**31) << 32
         self._block_draws: dict[int, list[tuple[int, int]]] = {}  # block -> its (episode index, group id)s
-        self._resets = [0] * len(
-            self.envs
-        )  # episodes started per sub-episode: its place in its block's draws
+        # Episodes started per sub-episode: its place in its block's draws.
+        self._resets = [0] * len(self.envs)
 
     # -- helpers ---------------------------------------------------------------------------------------------
 
