@@ -4,6 +4,11 @@ Per episode: success (``task_success`` at the end), steps taken, observations ke
 success rate per subset with a 95% Wilson interval, the average over subsets (its interval pools the episodes),
 the fraction of steps kept (averaged over episodes), memory efficiency E = 1 − kept/steps, invalid actions per
 episode, and the weighted score W = success · (1 − kept%/100) (the paper's W with one benchmark).
+
+Every gate plays the same eval episodes (the same worlds and instructions), so two gates can also be compared
+episode by episode: ``paired_difference`` is the mean of the per-episode success differences with its 95%
+interval. Two separate intervals that overlap do not mean the difference is not significant; this test
+answers that question directly, and it is much tighter because each episode's difficulty cancels.
 """
 
 from __future__ import annotations
@@ -54,6 +59,9 @@ def summarize(records: Sequence[EpisodeRecord], subsets: Sequence[str]) -> dict:
         success[subset] = wins / len(rows)
         interval[subset] = list(wilson_interval(wins, len(rows)))
     chosen = [r for r in records if r.subset in subsets]
+    # Per-episode success in episode order, for paired comparisons between gates on the same episodes.
+    ordered = sorted(chosen, key=lambda r: r.episode_index)
+    outcomes = {s: [int(r.success) for r in ordered if r.subset == s] for s in subsets}
     success["avg"] = sum(success[s] for s in subsets) / len(subsets)
     interval["avg"] = list(wilson_interval(sum(r.success for r in chosen), len(chosen)))
     kept = sum(r.kept_fraction for r in chosen) / len(chosen)
@@ -66,4 +74,42 @@ def summarize(records: Sequence[EpisodeRecord], subsets: Sequence[str]) -> dict:
         "steps": sum(r.steps for r in chosen) / len(chosen),
         "weighted_score": success["avg"] * (1.0 - kept),
         "episodes": len(chosen),
+        "outcomes": outcomes,
     }
+
+
+def paired_difference(a: dict[str, Sequence[int]], b: dict[str, Sequence[int]]) -> dict:
+    """Success of gate ``a`` minus gate ``b`` on the same episodes (``summarize``'s ``outcomes``, per subset in
+    episode order): the mean per-episode difference over every episode, and its 95% normal interval
+    (mean ± 1.96 · sd / √n, n = episodes). With the same number of episodes per subset the mean is the difference
+    of the two ``avg`` success rates."""
+    if a.keys() != b.keys() or any(len(a[s]) != len(b[s]) for s in a):
+        raise ValueError(
+            "paired comparison needs the same episodes: got "
+            f"{ {s: len(v) for s, v in a.items()} } against { {s: len(v) for s, v in b.items()} } per subset"
+        )
+    diffs = [x - y for s in a for x, y in zip(a[s], b[s], strict=True)]
+    n = len(diffs)
+    if n < 2:
+        raise ValueError(f"paired comparison needs at least 2 episodes, got {n}")
+    mean = sum(diffs) / n
+    sd = math.sqrt(sum((d - mean) ** 2 for d in diffs) / (n - 1))
+    half = 1.959964 * sd / math.sqrt(n)
+    return {"diff": mean, "ci95": [mean - half, mean + half], "episodes": n}
+
+
+def paired_comparisons(methods: dict[str, dict]) -> dict[str, dict[str, dict]]:
+    """Every learned gate (``head_X``) against the baselines any learned gate must beat, where both were
+    evaluated: ``none``, ``complete``, ``novelty`` and ``random`` (the random gate at the head's own keep rate,
+    ``random_X``). Summaries without ``outcomes`` (evaluated before they were recorded) are skipped."""
+    out: dict[str, dict[str, dict]] = {}
+    for head in (m for m in methods if m.startswith("head_") and "outcomes" in methods[m]):
+        rivals = {r: r for r in ("none", "complete", "novelty")} | {
+            "random": "random_" + head.removeprefix("head_")
+        }
+        out[head] = {
+            name: paired_difference(methods[head]["outcomes"], methods[method]["outcomes"])
+            for name, method in rivals.items()
+            if "outcomes" in methods.get(method, {})
+        }
+    return out

@@ -26,6 +26,21 @@ def results_table(methods: dict[str, dict], subsets: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def paired_table(paired: dict[str, dict[str, dict]]) -> str:
+    """Markdown: each head's success minus each baseline's on the same episodes (points, with the 95% CI)."""
+    rivals = list(dict.fromkeys(rival for comparisons in paired.values() for rival in comparisons))
+    lines = ["| Head | " + " | ".join(f"− {r}" for r in rivals) + " |", "|" + "---|" * (len(rivals) + 1)]
+    for head, comparisons in paired.items():
+        cells = [_signed(comparisons[r]) if r in comparisons else "–" for r in rivals]
+        lines.append(f"| {head} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _signed(comparison: dict) -> str:
+    lo, hi = comparison["ci95"]
+    return f"{100 * comparison['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
 def sweep_table(sweep: dict[str, dict[str, dict]]) -> str:
     """Markdown: average success (%) of every method at every horizon."""
     horizons = list(sweep)
@@ -69,6 +84,11 @@ def write_results(results: dict[str, Any], output_dir: Path, subsets: Sequence[s
     split = results.get("config", {}).get("eval", {}).get("split", "eval")
     text = ["# MemCtrl results", "", f"Success (%) on the {split} split, kept % of steps, invalid actions per episode,",
             "and W = success · (1 − kept%/100) (%).", "", results_table(results["methods"], subsets)]  # fmt: skip
+    if "paired" in results:
+        text += ["", "## Paired differences (success points, the same episodes, 95% CI)", "",
+                 "Each head's success minus a baseline's, episode by episode; `random` is the random gate at that",
+                 "head's own keep rate. An interval above 0 is a significant win even where the two intervals above",
+                 "overlap.", "", paired_table(results["paired"])]  # fmt: skip
     if "sweep" in results:
         text += ["", "## Horizon sweep (average success, %)", "", sweep_table(results["sweep"])]
         plot_sweep(results["sweep"], output_dir / "sweep.png")

@@ -47,7 +47,7 @@ from memctrl.envs.memory_env import MemoryControlEnv
 from memctrl.evaluate import evaluate_gate
 from memctrl.factories import log_metrics, make_expert, make_logger, make_method_gate, validate_config
 from memctrl.heads import MemoryHead, make_memory_actor
-from memctrl.metrics import summarize
+from memctrl.metrics import paired_comparisons, summarize
 from memctrl.parallel import run_jobs
 from memctrl.report import write_results
 
@@ -316,6 +316,9 @@ def evaluate_methods(
     if cfg.offline.compare_labels and "head_offline" in methods:
         methods += [m for m in ("head_hindsight", "random_hindsight") if m not in methods]
     results = {"methods": _evaluate(cfg, backbone, methods, output_dir)}
+    paired = paired_comparisons(results["methods"])  # each head against each baseline, episode by episode
+    if paired:
+        results["paired"] = paired
     sweep = {}
     # The sweep's columns: the training horizon (already evaluated above) among the swept ones, in order.
     horizons = list(cfg.eval.horizons)

@@ -53,6 +53,15 @@ def test_toy_run_writes_every_method_in_the_results_schema(toy_run):
     assert on_disk["methods"]["complete"]["kept_fraction"] == 1.0
     assert on_disk["config"]["output_dir"] == str(out)
     assert "| head_rl |" in (out / "results.md").read_text()
+    # Each head against each baseline on the same episodes, in results.json and results.md.
+    assert set(on_disk["paired"]) == {"head_offline", "head_rl", "head_hindsight"}
+    for head, comparisons in on_disk["paired"].items():
+        assert set(comparisons) == {"none", "complete", "novelty", "random"}
+        rival = "random_" + head.removeprefix("head_")
+        expected = on_disk["methods"][head]["success"]["avg"] - on_disk["methods"][rival]["success"]["avg"]
+        assert comparisons["random"]["diff"] == pytest.approx(expected)
+        assert comparisons["random"]["episodes"] == 5 * 4
+    assert "## Paired differences" in (out / "results.md").read_text()
 
 
 def test_toy_run_leaves_heads_buffer_logs_and_state(toy_run):
