@@ -9,7 +9,8 @@ timed on the step's ``(B, D)`` embeddings.
     python benchmarks/backbone_throughput.py --device cuda --dtype bfloat16 --hidden-size 1536 --layers 12 \\
         --heads 12 --vision-hidden-size 512 --vision-layers 8 --image-side 448 --max-new-tokens 64  # see gpu_check.sh
 
-Prints a table, then ``head_share_b8: PCT``, then the headline ``batched_speedup_b8: VALUE`` last.
+Prints a table, the B = 8 step split into its prefill (the step with one new token) and its decode (the rest),
+then ``head_share_b8: PCT``, then the headline ``batched_speedup_b8: VALUE`` last.
 """
 
 from __future__ import annotations
@@ -165,6 +166,16 @@ def main() -> None:
                 print(f"{batch:>3} {mode:>10} {seconds:>9.4f} {batch / seconds:>14.2f}")
                 if batch == 8 and mode == "batched":
                     head_share = head_seconds(embeddings) / seconds
+        # Where batching pays: the prefill alone (one new token) against the rest, the decode, at B = 8.
+        full = {mode: 8 / rates[8, mode] for mode in ("sequential", "batched")}
+        backbone.max_new_tokens = 1
+        prefill = {mode: time_steps(backbone, 8, args.steps, mode == "sequential", args)[0] for mode in full}
+        backbone.max_new_tokens = args.max_new_tokens
+        for phase, seconds in (("prefill", prefill), ("decode", {m: full[m] - prefill[m] for m in full})):
+            print(
+                f"  {phase:>7} at B = 8: sequential {seconds['sequential']:.4f} s, batched {seconds['batched']:.4f} s"
+                f" ({seconds['sequential'] / seconds['batched']:.2f}x)"
+            )
         for batch in (b for b in args.batches if b != 8):
             print(f"batched_speedup_b{batch}: {rates[batch, 'batched'] / rates[batch, 'sequential']:.2f}")
         print(f"head_share_b8: {100 * head_share:.4f}%  (3-layer MLP forward on (8, D) vs one batched step)")
