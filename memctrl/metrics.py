@@ -83,12 +83,27 @@ def paired_difference(a: dict[str, Sequence[int]], b: dict[str, Sequence[int]]) 
     episode order): the mean per-episode difference over every episode, and its 95% normal interval
     (mean ± 1.96 · sd / √n, n = episodes). With the same number of episodes per subset the mean is the difference
     of the two ``avg`` success rates."""
-    if a.keys() != b.keys() or any(len(a[s]) != len(b[s]) for s in a):
-        raise ValueError(
-            "paired comparison needs the same episodes: got "
-            f"{ {s: len(v) for s, v in a.items()} } against { {s: len(v) for s, v in b.items()} } per subset"
-        )
-    diffs = [x - y for s in a for x, y in zip(a[s], b[s], strict=True)]
+    return pooled_paired_difference([(a, b)])
+
+
+def pooled_paired_difference(
+    pairs: Sequence[tuple[dict[str, Sequence[int]], dict[str, Sequence[int]]]],
+) -> dict:
+    """``paired_difference`` over several runs that played the same episodes (runs of one recipe with different
+    training seeds), one ``(a, b)`` pair of outcomes per run. Each episode's difference is first averaged over
+    the runs, so the interval is over the episodes, the unit the runs share: one hard episode counts once, not
+    once per run."""
+    per_run = []
+    for a, b in pairs:
+        if a.keys() != b.keys() or any(len(a[s]) != len(b[s]) for s in a):
+            raise ValueError(
+                "paired comparison needs the same episodes: got "
+                f"{ {s: len(v) for s, v in a.items()} } against { {s: len(v) for s, v in b.items()} } per subset"
+            )
+        per_run.append([x - y for s in sorted(a) for x, y in zip(a[s], b[s], strict=True)])
+    if any(len(d) != len(per_run[0]) for d in per_run):
+        raise ValueError(f"runs played different numbers of episodes: {[len(d) for d in per_run]}")
+    diffs = [sum(column) / len(column) for column in zip(*per_run, strict=True)]
     n = len(diffs)
     if n < 2:
         raise ValueError(f"paired comparison needs at least 2 episodes, got {n}")
@@ -98,18 +113,25 @@ def paired_difference(a: dict[str, Sequence[int]], b: dict[str, Sequence[int]]) 
     return {"diff": mean, "ci95": [mean - half, mean + half], "episodes": n}
 
 
+def rivals(head: str) -> dict[str, str]:
+    """The baselines any learned gate ``head_X`` must beat, by name: ``none``, ``complete``, ``novelty`` and
+    ``random``, the random gate at the head's own keep rate (``random_X``)."""
+    return {
+        "none": "none",
+        "complete": "complete",
+        "novelty": "novelty",
+        "random": "random_" + head.removeprefix("head_"),
+    }
+
+
 def paired_comparisons(methods: dict[str, dict]) -> dict[str, dict[str, dict]]:
-    """Every learned gate (``head_X``) against the baselines any learned gate must beat, where both were
-    evaluated: ``none``, ``complete``, ``novelty`` and ``random`` (the random gate at the head's own keep rate,
-    ``random_X``). Summaries without ``outcomes`` (evaluated before they were recorded) are skipped."""
+    """Every learned gate (``head_*``) against its ``rivals`` where both were evaluated, on the same episodes.
+    Summaries without ``outcomes`` (evaluated before they were recorded) are skipped."""
     out: dict[str, dict[str, dict]] = {}
     for head in (m for m in methods if m.startswith("head_") and "outcomes" in methods[m]):
-        rivals = {r: r for r in ("none", "complete", "novelty")} | {
-            "random": "random_" + head.removeprefix("head_")
-        }
         out[head] = {
             name: paired_difference(methods[head]["outcomes"], methods[method]["outcomes"])
-            for name, method in rivals.items()
+            for name, method in rivals(head).items()
             if "outcomes" in methods.get(method, {})
         }
     return out

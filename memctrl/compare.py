@@ -1,0 +1,130 @@
+"""Pool the results of several runs of one recipe that differ only in their training seed.
+
+    for s in 0 1 2; do python -m memctrl.train seed=$s output_dir=runs/seed$s; done
+    python -m memctrl.compare runs/seed0 runs/seed1 runs/seed2 [--out runs/seeds.md]
+
+One run's intervals say how much its 250 eval episodes could have gone otherwise; they do not say how much a new
+training seed moves a head (the RL stage in particular). This prints, as markdown:
+
+- per method, its average success in each run, the mean over the runs, and the mean kept %;
+- per head, its success minus each of its rivals' (``memctrl.metrics.rivals``), averaged per episode over the runs,
+  with a 95% interval over the episodes (``pooled_paired_difference``). Every run plays the same eval episodes,
+  so the episode is the unit they share.
+
+Runs must agree on everything that shapes the table but the seed (the split, the subsets, the episode count, the
+gates' settings, the training recipe); the check names any key that differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from memctrl.checkpoint import atomic_write_text
+from memctrl.metrics import pooled_paired_difference, rivals
+from memctrl.report import paired_table
+
+# Config keys that may differ between runs being pooled: the seed itself, where the run wrote, how it ran, and
+# the horizon sweep (extra columns, not the main table).
+FREE_KEYS = {"seed", "output_dir", "stage", "restart_stage", "progress", "torch_threads", "collector", "logger",
+             "viz", "eval.horizons", "checkpoint", "hydra"}  # fmt: skip
+
+
+def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
+    """Each run's ``results.json`` (a run directory or the file itself), checked to differ only in free keys."""
+    if len(paths) < 2:
+        raise ValueError(f"compare needs at least 2 runs, got {len(paths)}")
+    runs = []
+    for path in paths:
+        file = path / "results.json" if path.is_dir() else path
+        if not file.is_file():
+            raise FileNotFoundError(
+                f"no results.json at {file}: run `python -m memctrl.train output_dir={path}` first"
+            )
+        runs.append(json.loads(file.read_text()))
+    first = _flat(runs[0].get("config", {}))
+    for path, run in zip(paths[1:], runs[1:], strict=True):
+        config = _flat(run.get("config", {}))
+        differ = sorted(
+            k for k in first.keys() | config.keys() if not _free(k) and first.get(k) != config.get(k)
+        )
+        if differ:
+            raise ValueError(
+                f"{path} differs from {paths[0]} in more than the seed: {', '.join(differ)} "
+                f"(pool only runs of one recipe; free keys: {', '.join(sorted(FREE_KEYS))})"
+            )
+    return runs
+
+
+def compare_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """``{"methods": {NAME: {"success": [per run], "mean": float, "kept_fraction": float}}, "paired": {HEAD:
+    {RIVAL: {"diff", "ci95", "episodes"}}}}`` over the methods every run evaluated."""
+    methods = [m for m in runs[0]["methods"] if all(m in run["methods"] for run in runs)]
+    table = {}
+    for m in methods:
+        success = [run["methods"][m]["success"]["avg"] for run in runs]
+        kept = [run["methods"][m]["kept_fraction"] for run in runs]
+        table[m] = {
+            "success": success,
+            "mean": sum(success) / len(runs),
+            "kept_fraction": sum(kept) / len(runs),
+        }
+    paired: dict[str, dict[str, dict]] = {}
+    for head in (m for m in methods if m.startswith("head_")):
+        for name, rival in rivals(head).items():
+            if rival in methods and all(
+                "outcomes" in run["methods"][x] for run in runs for x in (head, rival)
+            ):
+                pairs = [
+                    (run["methods"][head]["outcomes"], run["methods"][rival]["outcomes"]) for run in runs
+                ]
+                paired.setdefault(head, {})[name] = pooled_paired_difference(pairs)
+    return {"methods": table, "paired": paired}
+
+
+def comparison_markdown(comparison: dict[str, Any], names: list[str]) -> str:
+    """The two tables of ``compare_runs`` as markdown; ``names`` label the runs' columns."""
+    lines = ["| Method | " + " | ".join(names) + " | Mean | Kept % (mean) |", "|" + "---|" * (len(names) + 3)]
+    for method, row in comparison["methods"].items():
+        cells = [f"{100 * s:.1f}" for s in row["success"]]
+        lines.append(f"| {method} | " + " | ".join(cells) + f" | {100 * row['mean']:.1f} | "
+                     f"{100 * row['kept_fraction']:.1f} |")  # fmt: skip
+    if comparison["paired"]:
+        lines += ["", f"Success minus each rival's, per episode averaged over the {len(names)} runs (points, 95% CI):",
+                  "", paired_table(comparison["paired"])]  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories (or their results.json)")
+    parser.add_argument("--out", type=Path, default=None, help="also write the markdown here")
+    args = parser.parse_args(argv)
+    comparison = compare_runs(load_runs(args.runs))
+    text = comparison_markdown(
+        comparison, [path.name if path.is_dir() else path.parent.name for path in args.runs]
+    )
+    print(text)
+    if args.out is not None:
+        atomic_write_text(args.out, text + "\n")
+
+
+def _flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
+def _free(key: str) -> bool:
+    return any(key == free or key.startswith(free + ".") for free in FREE_KEYS)
+
+
+if __name__ == "__main__":
+    main()

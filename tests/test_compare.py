@@ -1,0 +1,70 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from memctrl.compare import compare_runs, load_runs, main
+from memctrl.metrics import pooled_paired_difference
+
+
+def _method(outcomes: list[int], kept: float) -> dict:
+    return {
+        "success": {"avg": sum(outcomes) / len(outcomes)},
+        "kept_fraction": kept,
+        "outcomes": {"base": outcomes},
+    }
+
+
+def _run(tmp_path, name: str, seed: int, head: list[int], rival: list[int], **config) -> str:
+    directory = tmp_path / name
+    directory.mkdir()
+    results = {
+        "methods": {"complete": _method(rival, 1.0), "head_rl": _method(head, 0.25)},
+        "config": {"seed": seed, "output_dir": str(directory), "backbone": {"p_distract": 0.06}, **config},
+    }
+    (directory / "results.json").write_text(json.dumps(results))
+    return str(directory)
+
+
+def test_pooled_difference_averages_each_episode_over_the_runs_first():
+    # Per-episode differences averaged over the two runs: [1, 0.5, 0, -0.5] -> mean 0.25 over 4 episodes.
+    pooled = pooled_paired_difference(
+        [({"base": [1, 1, 0, 0]}, {"base": [0, 0, 0, 0]}), ({"base": [1, 0, 0, 0]}, {"base": [0, 0, 0, 1]})]
+    )
+    assert pooled["diff"] == pytest.approx(0.25) and pooled["episodes"] == 4
+    sd = (sum((d - 0.25) ** 2 for d in (1, 0.5, 0, -0.5)) / 3) ** 0.5
+    assert pooled["ci95"] == pytest.approx([0.25 - 1.959964 * sd / 2, 0.25 + 1.959964 * sd / 2])
+    with pytest.raises(ValueError, match="different numbers of episodes"):
+        pooled_paired_difference([({"base": [1]}, {"base": [0]}), ({"base": [1, 0]}, {"base": [0, 0]})])
+
+
+def test_compare_pools_runs_that_differ_only_in_the_seed(tmp_path, capsys):
+    a = _run(tmp_path, "seed0", 0, head=[1, 1, 0, 0], rival=[0, 0, 0, 0])
+    b = _run(tmp_path, "seed1", 1, head=[1, 0, 0, 0], rival=[0, 0, 0, 1])
+    comparison = compare_runs(load_runs([tmp_path / "seed0", tmp_path / "seed1"]))
+    assert comparison["methods"]["head_rl"]["success"] == [0.5, 0.25]
+    assert comparison["methods"]["head_rl"]["mean"] == pytest.approx(0.375)
+    assert comparison["paired"]["head_rl"]["complete"]["diff"] == pytest.approx(0.25)
+    assert set(comparison["paired"]["head_rl"]) == {"complete"}  # no none / novelty / random_rl in these runs
+
+    out = tmp_path / "seeds.md"
+    main([a, b, "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert "| head_rl | 50.0 | 25.0 | 37.5 | 25.0 |" in printed
+    assert "+25.0 [" in printed and out.read_text() == printed
+
+
+def test_compare_refuses_runs_of_different_recipes(tmp_path):
+    _run(tmp_path, "a", 0, head=[1, 0], rival=[0, 0])
+    _run(tmp_path, "b", 1, head=[1, 0], rival=[0, 0], memory={"horizon": 4})
+    with pytest.raises(ValueError, match="differs from .* in more than the seed: memory.horizon"):
+        load_runs([tmp_path / "a", tmp_path / "b"])
+
+
+def test_compare_names_a_missing_run_and_needs_two(tmp_path):
+    _run(tmp_path, "a", 0, head=[1, 0], rival=[0, 0])
+    with pytest.raises(FileNotFoundError, match="no results.json at .*missing"):
+        load_runs([tmp_path / "a", tmp_path / "missing"])
+    with pytest.raises(ValueError, match="at least 2 runs"):
+        load_runs([tmp_path / "a"])
