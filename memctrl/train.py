@@ -9,7 +9,8 @@ What it does (the paper's method, end to end):
 3. ``online``: μ_RL is trained with ``MemoryReinforceLoss`` on complete episodes collected by torchrl's
    ``Collector`` from ``MemoryControlEnv``, reward R = r + 1[a valid].
 4. ``eval``: none, complete, simple, both heads, random at each head's keep rate, and novelty, on the eval split
-   of every subset; ``results.json`` and ``results.md`` (laid out like the paper's Table 1).
+   of every subset; ``results.json`` and ``results.md`` (laid out like the paper's Table 1, plus each head's
+   paired difference from none, complete, novelty and random on the same episodes).
 
 How it departs from the paper: the CPU default runs BabyAI-EB (an EmbodiedBench-style benchmark over BabyAI
 worlds) and a planner stand-in instead of EB-ALFRED/EB-Habitat and a 7B MLLM; one action of each plan runs per
