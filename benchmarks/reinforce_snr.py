@@ -34,14 +34,17 @@ from memctrl.envs.memory_env import MemoryControlEnv
 from memctrl.heads import MemoryHead, make_memory_actor
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
-BASELINES = {"mean": {"group_size": 1, "num_envs": None}, "loo": {"group_size": 4, "num_envs": 20}}
+ROLLOUTS = {  # per baseline: rollouts of each episode, and the envs they run on
+    "mean": {"group_size": 1, "num_envs": None},
+    "loo": {"group_size": 4, "num_envs": 20},
+}
 
 
 def batch_gradients(
     cfg, backbone, head: MemoryHead, baseline: str, episodes: int, batches: int
 ) -> torch.Tensor:
     """``(batches, P)``: the actor loss's gradient over μ's parameters on each of ``batches`` fresh batches."""
-    setting = BASELINES[baseline]
+    setting = ROLLOUTS[baseline]
     env_cfg = OmegaConf.merge(cfg, {"env": {"num_envs": setting["num_envs"] or cfg.env.num_envs}})
     env = MemoryControlEnv.from_config(env_cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train",
                                        text_observation=False, seed=cfg.seed, group_size=setting["group_size"])  # fmt: skip
@@ -106,7 +109,7 @@ def main() -> None:
           f"normalize_advantage {cfg.online.normalize_advantage}")  # fmt: skip
     print(f"{'baseline':>8} {'episodes':>8} {'cos':>7} {'snr':>7}")
     headline = math.nan
-    for baseline in BASELINES:
+    for baseline in ROLLOUTS:
         for episodes in args.episodes:
             cos, snr = agreement(batch_gradients(cfg, backbone, head, baseline, episodes, args.batches))
             print(f"{baseline:>8} {episodes:>8} {cos:>7.3f} {snr:>7.3f}")

@@ -7,9 +7,9 @@ One run's intervals say how much its 250 eval episodes could have gone otherwise
 training seed moves a head (the RL stage in particular). This prints, as markdown:
 
 - per method, its average success in each run, the mean over the runs, and the mean kept %;
-- per head, its success minus each of its rivals' (``memctrl.metrics.rivals``), averaged per episode over the runs,
-  with a 95% interval over the episodes (``pooled_paired_difference``). Every run plays the same eval episodes,
-  so the episode is the unit they share.
+- per head, its success minus each of its rivals' (``memctrl.metrics.paired_comparisons``), averaged per episode
+  over the runs, with a 95% interval over the episodes (``pooled_paired_difference``). Every run plays the same
+  eval episodes, so the episode is the unit they share.
 
 Runs must agree on everything that shapes the table but the seed (the split, the subsets, the episode count, the
 gates' settings, the training recipe); the check names any key that differs.
@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from memctrl.checkpoint import atomic_write_text
-from memctrl.metrics import pooled_paired_difference, rivals
+from memctrl.metrics import paired_comparisons
 from memctrl.report import paired_table
 
 # Config keys that may differ between runs being pooled: the seed itself, where the run wrote, how it ran, and
@@ -71,17 +71,7 @@ def compare_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
             "mean": sum(success) / len(runs),
             "kept_fraction": sum(kept) / len(runs),
         }
-    paired: dict[str, dict[str, dict]] = {}
-    for head in (m for m in methods if m.startswith("head_")):
-        for name, rival in rivals(head).items():
-            if rival in methods and all(
-                "outcomes" in run["methods"][x] for run in runs for x in (head, rival)
-            ):
-                pairs = [
-                    (run["methods"][head]["outcomes"], run["methods"][rival]["outcomes"]) for run in runs
-                ]
-                paired.setdefault(head, {})[name] = pooled_paired_difference(pairs)
-    return {"methods": table, "paired": paired}
+    return {"methods": table, "paired": paired_comparisons(*(run["methods"] for run in runs))}
 
 
 def comparison_markdown(comparison: dict[str, Any], names: list[str]) -> str:

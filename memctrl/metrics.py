@@ -124,14 +124,22 @@ def rivals(head: str) -> dict[str, str]:
     }
 
 
-def paired_comparisons(methods: dict[str, dict]) -> dict[str, dict[str, dict]]:
-    """Every learned gate (``head_*``) against its ``rivals`` where both were evaluated, on the same episodes.
-    Summaries without ``outcomes`` (evaluated before they were recorded) are skipped."""
+def paired_comparisons(*runs: dict[str, dict]) -> dict[str, dict[str, dict]]:
+    """Every learned gate (``head_*``) against its ``rivals`` on the same episodes, in one run's ``methods``, or
+    pooled over several runs' (``pooled_paired_difference``). A comparison needs both gates' ``outcomes`` in
+    every run: summaries evaluated before outcomes were recorded are skipped, and so is a head left with no
+    rival."""
+
+    def recorded(method: str) -> bool:
+        return all("outcomes" in run.get(method, {}) for run in runs)
+
     out: dict[str, dict[str, dict]] = {}
-    for head in (m for m in methods if m.startswith("head_") and "outcomes" in methods[m]):
-        out[head] = {
-            name: paired_difference(methods[head]["outcomes"], methods[method]["outcomes"])
+    for head in (m for m in runs[0] if m.startswith("head_") and recorded(m)):
+        comparisons = {
+            name: pooled_paired_difference([(run[head]["outcomes"], run[method]["outcomes"]) for run in runs])
             for name, method in rivals(head).items()
-            if "outcomes" in methods.get(method, {})
+            if recorded(method)
         }
+        if comparisons:
+            out[head] = comparisons
     return out
