@@ -10,7 +10,8 @@ timed on the step's ``(B, D)`` embeddings.
         --heads 12 --vision-hidden-size 512 --vision-layers 8 --image-side 448 --max-new-tokens 64  # see gpu_check.sh
 
 Prints a table, the B = 8 step split into its prefill (the step with one new token) and its decode (the rest),
-then ``head_share_b8: PCT``, then the headline ``batched_speedup_b8: VALUE`` last.
+then ``head_share_b8: PCT``, then the headline ``batched_speedup_b8: VALUE`` last. ``--profile-prefill`` adds
+torch.profiler's top ops of one batched prefill.
 """
 
 from __future__ import annotations
@@ -104,6 +105,16 @@ def head_seconds(embeddings: torch.Tensor, repeats: int = 200) -> float:
     return (time.perf_counter() - start) / repeats
 
 
+def profile_prefill(backbone: HFBackbone, args) -> None:
+    """torch.profiler's top ops, by self CPU time, of one batched B = 8 step with one new token (the prefill)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    observations, instructions, contexts, names = episodes(8, args.obs_px, args.horizon)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        backbone.act_and_embed(observations, instructions, contexts, names)
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=6))
+
+
 def _sync(backbone: HFBackbone) -> None:
     if backbone.model.device.type == "cuda":
         torch.cuda.synchronize()
@@ -133,6 +144,9 @@ def main() -> None:
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8])
     # Tiny ops gain little from more threads, and on a shared CPU OpenMP's spinning barriers stall for seconds.
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument(
+        "--profile-prefill", action="store_true", help="also print the top ops of one batched B = 8 prefill"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if 8 not in args.batches:
@@ -170,6 +184,8 @@ def main() -> None:
         full = {mode: 8 / rates[8, mode] for mode in ("sequential", "batched")}
         backbone.max_new_tokens = 1
         prefill = {mode: time_steps(backbone, 8, args.steps, mode == "sequential", args)[0] for mode in full}
+        if args.profile_prefill:
+            profile_prefill(backbone, args)
         backbone.max_new_tokens = args.max_new_tokens
         for phase, seconds in (("prefill", prefill), ("decode", {m: full[m] - prefill[m] for m in full})):
             print(
