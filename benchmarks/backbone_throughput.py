@@ -66,31 +66,37 @@ def episodes(batch: int, image_px: int, horizon: int) -> tuple[list, list, list,
     return observations, [INSTRUCTION] * batch, contexts, [ACTION_NAMES] * batch
 
 
-def time_steps(
-    backbone: HFBackbone, batch: int, steps: int, sequential: bool, args
-) -> tuple[float, torch.Tensor]:
-    """Median seconds per step (after one warm-up step; the median resists a busy shared CPU) and embeddings."""
+def time_steps(backbone: HFBackbone, batch: int, steps: int, args) -> tuple[dict[str, float], torch.Tensor]:
+    """Median seconds per step of each mode, and the batched step's embeddings.
+
+    The two modes alternate step by step (after one warm-up step each: allocator, kernels, processor caches), so a
+    busy shared CPU slows both alike rather than whichever ran during the busy spell; the median resists the rest.
+    """
     observations, instructions, contexts, names = episodes(batch, args.obs_px, args.horizon)
 
-    def step() -> torch.Tensor:
-        if sequential:
-            return torch.cat(
-                [
-                    backbone.act_and_embed([o], [i], [c], [n])[1]
-                    for o, i, c, n in zip(observations, instructions, contexts, names, strict=True)
-                ]
-            )
+    def sequential() -> torch.Tensor:
+        return torch.cat(
+            [
+                backbone.act_and_embed([o], [i], [c], [n])[1]
+                for o, i, c, n in zip(observations, instructions, contexts, names, strict=True)
+            ]
+        )
+
+    def batched() -> torch.Tensor:
         return backbone.act_and_embed(observations, instructions, contexts, names)[1]
 
-    embeddings = step()  # warm-up: allocator, kernels, processor caches
-    seconds = []
-    for _ in range(steps):
-        _sync(backbone)
-        start = time.perf_counter()
+    modes = {"sequential": sequential, "batched": batched}
+    for step in modes.values():
         embeddings = step()
-        _sync(backbone)
-        seconds.append(time.perf_counter() - start)
-    return statistics.median(seconds), embeddings
+    seconds: dict[str, list[float]] = {mode: [] for mode in modes}
+    for _ in range(steps):
+        for mode, step in modes.items():
+            _sync(backbone)
+            start = time.perf_counter()
+            embeddings = step()
+            _sync(backbone)
+            seconds[mode].append(time.perf_counter() - start)
+    return {mode: statistics.median(times) for mode, times in seconds.items()}, embeddings
 
 
 def head_seconds(embeddings: torch.Tensor, repeats: int = 200) -> float:
@@ -139,6 +145,11 @@ def main() -> None:
     parser.add_argument(
         "--max-new-tokens", type=int, default=256, help="an EmbodiedBench answer is 300-600 tokens"
     )
+    parser.add_argument(
+        "--attn-implementation",
+        default=None,
+        help="HFBackbone's attn_implementation; default: its own (sdpa_unpadded on a CPU), or e.g. sdpa",
+    )
     parser.add_argument("--horizon", type=int, default=3, help="kept entries in each episode's context")
     parser.add_argument("--steps", type=int, default=3, help="timed steps per configuration")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8])
@@ -161,29 +172,30 @@ def main() -> None:
         image_size = args.image_side or (56 if args.kind != "gemma3" else 28)
         backbone = HFBackbone(
             str(Path(directory) / args.kind), dtype=args.dtype, device=args.device,
-            max_new_tokens=args.max_new_tokens, image_size=image_size,
+            max_new_tokens=args.max_new_tokens, image_size=image_size, attn_implementation=args.attn_implementation,
         )  # fmt: skip
         params = sum(p.numel() for p in backbone.model.parameters())
         device = torch.cuda.get_device_name() if backbone.model.device.type == "cuda" else "cpu"
         print(
             f"model: random {args.kind}, {params / 1e6:.1f} M params, {args.dtype}, on {device}; "
             f"D = {backbone.embedding_dim}, {len(ACTION_NAMES)} actions, context {args.horizon}, "
-            f"max_new_tokens {args.max_new_tokens}, torch threads {torch.get_num_threads()}"
+            f"max_new_tokens {args.max_new_tokens}, torch threads {torch.get_num_threads()}, "
+            f"attention {backbone.model.config._attn_implementation}"
         )
         print(f"{'B':>3} {'mode':>10} {'s/step':>9} {'agent steps/s':>14}")
         rates: dict[tuple[int, str], float] = {}
         head_share = 0.0
         for batch in args.batches:
+            seconds, embeddings = time_steps(backbone, batch, args.steps, args)
             for mode in ("sequential", "batched"):
-                seconds, embeddings = time_steps(backbone, batch, args.steps, mode == "sequential", args)
-                rates[batch, mode] = batch / seconds
-                print(f"{batch:>3} {mode:>10} {seconds:>9.4f} {batch / seconds:>14.2f}")
-                if batch == 8 and mode == "batched":
-                    head_share = head_seconds(embeddings) / seconds
+                rates[batch, mode] = batch / seconds[mode]
+                print(f"{batch:>3} {mode:>10} {seconds[mode]:>9.4f} {batch / seconds[mode]:>14.2f}")
+            if batch == 8:
+                head_share = head_seconds(embeddings) / seconds["batched"]
         # Where batching pays: the prefill alone (one new token) against the rest, the decode, at B = 8.
         full = {mode: 8 / rates[8, mode] for mode in ("sequential", "batched")}
         backbone.max_new_tokens = 1
-        prefill = {mode: time_steps(backbone, 8, args.steps, mode == "sequential", args)[0] for mode in full}
+        prefill = time_steps(backbone, 8, args.steps, args)[0]
         if args.profile_prefill:
             profile_prefill(backbone, args)
         backbone.max_new_tokens = args.max_new_tokens

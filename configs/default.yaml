@@ -33,7 +33,7 @@ backbone:
   model: null
   dtype: float32                      # float32 | bfloat16 | float16
   device: cpu
-  attn_implementation: null           # null (model default) | sdpa | eager | flash_attention_2
+  attn_implementation: null           # null: sdpa_unpadded on cpu, else the model default | sdpa | eager | flash_attention_2
   trust_remote_code: false
   embedding_layer: -1                 # hidden-state layer pooled for μ
   pooling: last                       # last | mean

@@ -32,7 +32,7 @@ from PIL import Image
 from transformers import AutoConfig, AutoModelForImageTextToText, AutoProcessor, GenerationConfig
 from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
 
-from memctrl.backbones import prompts
+from memctrl.backbones import attention, prompts
 from memctrl.backbones.decoding import parse_yes_no
 from memctrl.memory import MemoryEntry
 
@@ -76,8 +76,9 @@ class HFBackbone:
     Keyword Args:
         dtype: ``"auto"`` (the checkpoint's), ``"float32"``, ``"bfloat16"`` or ``"float16"``.
         device: where the model runs (``"cpu"``, ``"cuda"``, ``"cuda:1"``).
-        attn_implementation: passed to ``from_pretrained`` (``"sdpa"``, ``"eager"``, ``"flash_attention_2"``);
-            ``None`` lets transformers choose.
+        attn_implementation: passed to ``from_pretrained`` (``"sdpa"``, ``"eager"``, ``"flash_attention_2"``,
+            ``"sdpa_unpadded"``). ``None``: ``"sdpa_unpadded"`` (attention.py: SDPA without the left padding of a
+            batched prefill) on a CPU, transformers' own choice on any other device.
         trust_remote_code: allow a checkpoint's own Python code. Off unless turned on.
         embedding_layer: which entry of ``hidden_states`` the embedding pools (0 = input embeddings, -1 = last).
         pooling: ``"last"`` (the current image's last token) or ``"mean"`` (every token up to it).
@@ -142,6 +143,8 @@ class HFBackbone:
         self.processor = AutoProcessor.from_pretrained(model, trust_remote_code=trust_remote_code)
         # Decoder-only batches pad on the left, so every row's last position is its last prompt token.
         self.processor.tokenizer.padding_side = "left"
+        if attn_implementation is None and torch.device(device).type == "cpu":
+            attn_implementation = attention.NAME
         self.model = AutoModelForImageTextToText.from_pretrained(
             model,
             config=config,
