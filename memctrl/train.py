@@ -26,6 +26,7 @@ Run:
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import time
 from pathlib import Path
@@ -51,6 +52,8 @@ from memctrl.heads import MemoryHead, make_memory_actor
 from memctrl.metrics import paired_comparisons, summarize
 from memctrl.parallel import run_jobs
 from memctrl.report import write_results
+
+log = logging.getLogger(__name__)
 
 STAGE_ORDER = ("expert", "offline", "online", "eval")
 # What restart_stage=<stage> discards, relative to the output directory.
@@ -350,6 +353,11 @@ def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Pa
         path = output_dir / "eval" / tag / f"{method}.json"
         if path.is_file():
             out[method] = json.loads(path.read_text())
+            if "outcomes" not in out[method]:
+                log.warning(
+                    "%s was evaluated before per-episode outcomes were recorded, so %s has no paired differences; "
+                    "delete the file (and its random_* partner's) to re-evaluate it", path, method
+                )  # fmt: skip
             continue
         keep_rate = None
         if method.startswith("random_"):

@@ -87,6 +87,21 @@ def test_rerun_on_a_finished_dir_redoes_nothing_but_eval(toy_run):
     assert again["methods"] == json.loads((out / "results.json").read_text())["methods"]
 
 
+def test_cached_summary_without_outcomes_is_named_and_left_out_of_the_paired_table(toy_run, tmp_path, caplog):
+    out, _ = toy_run
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    cached = run / "eval" / "h8" / "head_rl.json"
+    summary = json.loads(cached.read_text())
+    del summary["outcomes"]  # as written before outcomes were recorded
+    cached.write_text(json.dumps(summary))
+    with caplog.at_level("WARNING", logger="memctrl.train"):
+        again = train(toy(run))
+    assert str(cached) in caplog.text and "delete the file" in caplog.text
+    assert "head_rl" not in again["paired"] and "head_offline" in again["paired"]
+    assert again["methods"]["head_rl"]["success"] == summary["success"]  # read back, not rerun
+
+
 def test_same_seed_same_results(toy_run, tmp_path):
     out, results = toy_run
     assert train(toy(tmp_path))["methods"] == results["methods"]
