@@ -272,6 +272,10 @@ def test_from_config_builds_and_validates():
         ({"dtype": "int8"}, r"dtype 'int8' is not supported; valid:"),
         ({"embedding_layer": 3}, r"embedding_layer 3 is out of range .* valid: -3 \.\. 2"),
         ({"max_new_tokens": 0}, "max_new_tokens must be >= 1"),
+        (
+            {"attn_implementation": "sdpa_unpaded"},
+            r"'sdpa_unpaded' is not supported; valid: .*'sdpa_unpadded'",
+        ),
     ],
 )
 def test_bad_options_fail_at_start_up(kwargs, match):

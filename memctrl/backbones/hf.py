@@ -29,7 +29,13 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from PIL import Image
-from transformers import AutoConfig, AutoModelForImageTextToText, AutoProcessor, GenerationConfig
+from transformers import (
+    AttentionInterface,
+    AutoConfig,
+    AutoModelForImageTextToText,
+    AutoProcessor,
+    GenerationConfig,
+)
 from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
 
 from memctrl.backbones import attention, prompts
@@ -120,6 +126,13 @@ class HFBackbone:
                 raise ValueError(f"{name} must be >= {least}, got {value}")
         if image_size < 1:
             raise ValueError(f"image_size must be a positive number of pixels, got {image_size}")
+        # transformers' attention functions, with attention.py's sdpa_unpadded among them
+        attentions = sorted(["eager", *AttentionInterface().valid_keys()])
+        if attn_implementation not in (None, *attentions) and "/" not in attn_implementation:
+            raise ValueError(
+                f"attn_implementation {attn_implementation!r} is not supported; valid: null (sdpa_unpadded on a CPU, "
+                f"transformers' choice elsewhere), {attentions}, or a kernels hub repo id"
+            )
         self.name = model
         self.pooling = pooling
         self.max_new_tokens = max_new_tokens
