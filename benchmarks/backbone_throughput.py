@@ -3,7 +3,7 @@
 A step is one ``act_and_embed`` per episode: one prefill that yields the embedding, then greedy generation from
 its cache. "batched" serves B episodes with one call; "sequential" makes B calls of one episode each, on the same
 observations, contexts and action lists, so both do the same work. The head is the paper's 3-layer MLP μ,
-timed on the step's ``(B, D)`` embeddings.
+timed on a step's worth of ``(B, D)`` embeddings.
 
     python benchmarks/backbone_throughput.py                     # tiny random Qwen2.5-VL on the CPU
     python benchmarks/backbone_throughput.py --device cuda --dtype bfloat16 --hidden-size 1536 --layers 12 \\
@@ -66,41 +66,38 @@ def episodes(batch: int, image_px: int, horizon: int) -> tuple[list, list, list,
     return observations, [INSTRUCTION] * batch, contexts, [ACTION_NAMES] * batch
 
 
-def time_steps(backbone: HFBackbone, batch: int, steps: int, args) -> tuple[dict[str, float], torch.Tensor]:
-    """Median seconds per step of each mode, and the batched step's embeddings.
+def time_steps(backbone: HFBackbone, batch: int, steps: int, args) -> dict[str, float]:
+    """Median seconds per step of each mode.
 
     The two modes alternate step by step (after one warm-up step each: allocator, kernels, processor caches), so a
     busy shared CPU slows both alike rather than whichever ran during the busy spell; the median resists the rest.
     """
     observations, instructions, contexts, names = episodes(batch, args.obs_px, args.horizon)
 
-    def sequential() -> torch.Tensor:
-        return torch.cat(
-            [
-                backbone.act_and_embed([o], [i], [c], [n])[1]
-                for o, i, c, n in zip(observations, instructions, contexts, names, strict=True)
-            ]
-        )
+    def sequential() -> None:
+        for o, i, c, n in zip(observations, instructions, contexts, names, strict=True):
+            backbone.act_and_embed([o], [i], [c], [n])
 
-    def batched() -> torch.Tensor:
-        return backbone.act_and_embed(observations, instructions, contexts, names)[1]
+    def batched() -> None:
+        backbone.act_and_embed(observations, instructions, contexts, names)
 
     modes = {"sequential": sequential, "batched": batched}
     for step in modes.values():
-        embeddings = step()
+        step()
     seconds: dict[str, list[float]] = {mode: [] for mode in modes}
     for _ in range(steps):
         for mode, step in modes.items():
             _sync(backbone)
             start = time.perf_counter()
-            embeddings = step()
+            step()
             _sync(backbone)
             seconds[mode].append(time.perf_counter() - start)
-    return {mode: statistics.median(times) for mode, times in seconds.items()}, embeddings
+    return {mode: statistics.median(times) for mode, times in seconds.items()}
 
 
 def head_seconds(embeddings: torch.Tensor, repeats: int = 200) -> float:
-    """Seconds for one forward of μ on a step's ``(B, D)`` embeddings (where the collector runs it)."""
+    """Seconds for one forward of μ on a ``(B, D)`` batch of embeddings, as the collector runs it each step (the
+    cost does not depend on the values)."""
     dim = embeddings.shape[1]
     head = nn.Sequential(nn.Linear(dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1))
     with torch.no_grad():
@@ -184,18 +181,17 @@ def main() -> None:
         )
         print(f"{'B':>3} {'mode':>10} {'s/step':>9} {'agent steps/s':>14}")
         rates: dict[tuple[int, str], float] = {}
-        head_share = 0.0
         for batch in args.batches:
-            seconds, embeddings = time_steps(backbone, batch, args.steps, args)
+            seconds = time_steps(backbone, batch, args.steps, args)
             for mode in ("sequential", "batched"):
                 rates[batch, mode] = batch / seconds[mode]
                 print(f"{batch:>3} {mode:>10} {seconds[mode]:>9.4f} {batch / seconds[mode]:>14.2f}")
             if batch == 8:
-                head_share = head_seconds(embeddings) / seconds["batched"]
+                full = seconds  # the whole B = 8 step, split below
+                head_share = head_seconds(torch.zeros(8, backbone.embedding_dim)) / seconds["batched"]
         # Where batching pays: the prefill alone (one new token) against the rest, the decode, at B = 8.
-        full = {mode: 8 / rates[8, mode] for mode in ("sequential", "batched")}
         backbone.max_new_tokens = 1
-        prefill = time_steps(backbone, 8, args.steps, args)[0]
+        prefill = time_steps(backbone, 8, args.steps, args)
         if args.profile_prefill:
             profile_prefill(backbone, args)
         backbone.max_new_tokens = args.max_new_tokens

@@ -355,8 +355,8 @@ def _evaluate(cfg: DictConfig, backbone: Any, methods: list[str], output_dir: Pa
             out[method] = json.loads(path.read_text())
             if "outcomes" not in out[method]:
                 log.warning(
-                    "%s was evaluated before per-episode outcomes were recorded, so %s has no paired differences; "
-                    "delete the file (and its random_* partner's) to re-evaluate it", path, method
+                    "%s was evaluated before per-episode outcomes were recorded, so the paired table leaves out "
+                    "every comparison with %s; delete the file to re-evaluate it", path, method
                 )  # fmt: skip
             continue
         keep_rate = None

@@ -68,8 +68,7 @@ def sdpa_unpadded_forward(
     returns ``(B, L, H, d_v)``."""
     pads = None
     if (
-        attention_mask is not None
-        and attention_mask.dtype == torch.bool
+        attention_mask is not None  # causal_left_padding checks the rest of the mask
         and query.shape[2] > 1
         and query.shape[2] == key.shape[2]
         and dropout == 0.0
