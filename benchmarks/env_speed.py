@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from memctrl.envs import SUBSETS, BabyAIEBEnv, OracleExpert
+from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv, OracleExpert
 
 
 def skill_steps_per_s(render: bool, steps: int, seed: int = 0) -> float:

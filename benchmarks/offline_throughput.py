@@ -9,7 +9,7 @@ failures; ``--episodes-per-subset`` collects a smaller one). For each storage, `
 ``MemoryBCELoss``, backward, Adam). The memmap files have just been written, so they sit in the page cache:
 these are hot-cache figures (a buffer read cold from disk, or one larger than RAM, samples slower).
 ``offline_train_seconds`` is the wall time of ``run_offline`` with the default ``offline.steps`` and
-``offline.batch_size`` and one head (``offline.compare_labels=false``): loading the buffer into RAM, balancing
+``offline.batch_size`` and one head (``expert.labels=[paper]``): loading the buffer into RAM, balancing
 it, the steps, its checkpoints and saving the head. Every figure is a median over ``--repeats``, measured
 round-robin (the cores are shared).
 
@@ -32,7 +32,7 @@ from omegaconf import DictConfig
 
 from collectors.expert import ExpertBuffer
 from losses import MemoryBCELoss
-from memctrl.backbones import make_backbone
+from memctrl.factories import make_backbone
 from memctrl.heads import MemoryHead, make_memory_actor
 from memctrl.train import run_expert, run_offline
 
@@ -82,7 +82,7 @@ def main() -> None:
         "--episodes-per-subset", type=int, default=None, help="default: expert.episodes_per_subset"
     )
     args = parser.parse_args()
-    overrides = ["progress=false", "offline.compare_labels=false"]
+    overrides = ["progress=false", "expert.labels=[paper]", "online.init=head_paper", "eval.methods=[none]"]
     if args.episodes_per_subset is not None:
         overrides.append(f"expert.episodes_per_subset={args.episodes_per_subset}")
     cfg = load_config(overrides)

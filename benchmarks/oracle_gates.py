@@ -28,9 +28,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
-from memctrl.backbones import decode_plan, make_backbone
-from memctrl.envs.factory import make_embodied_env
+from memctrl.backbones import decode_plan
 from memctrl.envs.memory_env import EMPTY_PLAN
+from memctrl.factories import make_backbone, make_embodied_env
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")

@@ -47,9 +47,9 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from collectors.online import make_online_collector
-from memctrl.backbones import decode_plan, make_backbone
-from memctrl.envs.factory import make_embodied_env
-from memctrl.envs.memory_env import EMPTY_PLAN, MemoryControlEnv
+from memctrl.backbones import decode_plan
+from memctrl.envs.memory_env import EMPTY_PLAN
+from memctrl.factories import make_backbone, make_embodied_env, make_memory_env
 from memctrl.gates import make_gate
 from memctrl.heads import MemoryHead, make_memory_actor
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
@@ -169,8 +169,8 @@ def pipeline(
     """Wall and CPU seconds to collect ``batches`` batches of ``online.episodes_per_batch`` complete episodes,
     the collector's construction (wall seconds, not in the first two), the env frames it took, and the
     episodes yielded."""
-    env = MemoryControlEnv.from_config(cfg, eval_set=list(cfg.subsets), split="train", num_envs=num_envs,
-                                       text_observation=text)  # fmt: skip
+    env = make_memory_env(cfg, eval_set=list(cfg.subsets), split="train", num_envs=num_envs,
+                          text_observation=text)  # fmt: skip
     played: list[tuple[int, int]] = []
     construction = time.perf_counter()
     collector = make_online_collector(

@@ -29,8 +29,7 @@ from omegaconf import OmegaConf
 
 from collectors.online import make_online_collector, shutdown_collector
 from losses.reinforce import MemoryReinforceLoss
-from memctrl.backbones import make_backbone
-from memctrl.envs.memory_env import MemoryControlEnv
+from memctrl.factories import make_backbone, make_memory_env
 from memctrl.heads import MemoryHead, make_memory_actor
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
@@ -46,8 +45,8 @@ def batch_gradients(
     """``(batches, P)``: the actor loss's gradient over μ's parameters on each of ``batches`` fresh batches."""
     setting = ROLLOUTS[baseline]
     env_cfg = OmegaConf.merge(cfg, {"env": {"num_envs": setting["num_envs"] or cfg.env.num_envs}})
-    env = MemoryControlEnv.from_config(env_cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train",
-                                       text_observation=False, seed=cfg.seed, group_size=setting["group_size"])  # fmt: skip
+    env = make_memory_env(env_cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train",
+                          text_observation=False, seed=cfg.seed, group_size=setting["group_size"])  # fmt: skip
     actor = make_memory_actor(head)
     loss_module = MemoryReinforceLoss(actor, gamma=cfg.online.gamma, baseline=baseline,
                                       normalize_advantage=cfg.online.normalize_advantage)  # fmt: skip
@@ -81,7 +80,7 @@ def main() -> None:
     parser.add_argument("--run", type=Path, required=True, help="a trained run's output_dir")
     parser.add_argument(
         "--head",
-        default="offline_hindsight",
+        default="head_hindsight",
         help="the head under heads/ to hold fixed, or scratch (a fresh μ)",
     )
     parser.add_argument("--batches", type=int, default=8, help="independent batches per setting (>= 2)")

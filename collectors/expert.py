@@ -2,17 +2,7 @@
 
 As in the paper, the expert (here BabyAI-EB's privileged oracle, in the paper GPT-4o) is rolled out, every
 observation it saw is embedded by the student backbone (the frozen MLLM μ will sit on), and each step is
-labelled. Two label rules are stored side by side:
-
-- ``label_paper`` (default): positive if the expert's action was valid (``last_action_success``) or its episode
-  succeeded, else negative;
-- ``label_hindsight`` (ours): positive if the episode needed this entry of memory later and the memory did not
-  already hold it: the observation shows an object the instruction names or a later valid action targets (a
-  condition to settle, a reference object, a key, a put-next destination, a door to pass) that no entry of the
-  context kept so far shows; or its action made task progress (an agent that forgets a finished subgoal does
-  it again); or its action changed what no later observation shows (it passed a door or put an object down,
-  and an agent that forgets it goes back or picks the object up again). The context is the one the rule's own
-  labels build, cut to the horizon.
+labelled by the rules in ``memctrl.labels`` (the paper's, and our hindsight rule), stored side by side.
 
 The student's embedding of step t is taken with the expert's action (the entry μ decides on; a backbone whose
 ``embeds_action`` is false ignores it) and the context the rule's labels would have given it (a memory bank fed
@@ -31,9 +21,7 @@ memmap storage corrupts per-row strings), with the text in a ``texts.jsonl`` sid
 from __future__ import annotations
 
 import json
-import re
-from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -43,10 +31,9 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 from tqdm import tqdm
 
-from memctrl.backbones.encoder import parse_skill
+from memctrl.checkpoint import CheckpointError
+from memctrl.labels import LABEL_RULES, check_rule, hindsight_labels, paper_labels
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
-
-LABEL_RULES = ("paper", "hindsight")
 
 
 class FallibleExpert:
@@ -79,38 +66,6 @@ class FallibleExpert:
 
     def update(self, info: dict[str, Any]) -> None:
         self.expert.update(info)
-
-
-def action_target(action: str) -> str | None:
-    """The object an action names (``"navigate to the red ball"`` → ``"red ball"``), if any."""
-    return parse_skill(action)[1]
-
-
-def label_episode(
-    steps: list[dict[str, Any]], success: bool, instruction: str = "", horizon: int | None = None
-) -> tuple[list[float], list[float]]:
-    """Both label rules for one episode's steps (``visible``: names in view, ``action``, ``valid``,
-    ``progress``: whether the action raised ``task_progress``); ``horizon`` cuts the hindsight rule's context."""
-    paper = [float(step["valid"] or success) for step in steps]
-    hindsight: list[float] = []
-    context: deque[set[str]] = deque(maxlen=horizon)  # what each kept entry shows, newest last
-    for t, step in enumerate(steps):
-        later = {action_target(s["action"]) for s in steps[t + 1 :] if s["valid"]} - {None}
-        relevant = {name for name in step["visible"] if name in later or _names(instruction, name)}
-        keep = bool(relevant - set().union(*context)) or step["progress"] or _changes_unseen(step)
-        hindsight.append(float(keep))
-        if keep:
-            context.append(step["visible"])
-    return paper, hindsight
-
-
-def _changes_unseen(step: dict[str, Any]) -> bool:
-    """A valid step whose effect later observations do not show: passing a door, putting an object down."""
-    return step["valid"] and step["action"].startswith(("go through the ", "put down"))
-
-
-def _names(instruction: str, name: str) -> bool:
-    return re.search(rf"\b{re.escape(name)}\b", instruction) is not None
 
 
 class ExpertBuffer:
@@ -201,17 +156,23 @@ class ExpertBuffer:
         """The buffer ``save`` wrote under ``directory`` (read into RAM when ``in_memory``)."""
         directory = Path(directory)
         if not (directory / "buffer" / "storage_metadata.json").is_file():
-            raise FileNotFoundError(
+            raise CheckpointError(
                 f"no expert buffer under {directory}: expected {directory / 'buffer'} written by ExpertBuffer.save; "
-                "run the 'expert' stage first (stage=expert)"
+                "run the 'expert' stage first (stage=expert), or rebuild it with restart_stage=expert"
             )
-        # The files' own row count (the capacity they were written with) and the rows in use.
-        meta = json.loads((directory / "buffer" / "meta.json").read_text())
-        capacity = next(v["shape"][0] for v in meta.values() if isinstance(v, dict) and "shape" in v)
-        rows = json.loads((directory / "buffer" / "storage_metadata.json").read_text())["len"]
-        kwargs.pop("capacity", None)
-        on_disk = cls(directory, capacity=capacity, **kwargs)
-        on_disk.storage.loads(directory / "buffer")
+        try:
+            # The files' own row count (the capacity they were written with) and the rows in use.
+            meta = json.loads((directory / "buffer" / "meta.json").read_text())
+            capacity = next(v["shape"][0] for v in meta.values() if isinstance(v, dict) and "shape" in v)
+            rows = json.loads((directory / "buffer" / "storage_metadata.json").read_text())["len"]
+            kwargs.pop("capacity", None)
+            on_disk = cls(directory, capacity=capacity, **kwargs)
+            on_disk.storage.loads(directory / "buffer")
+        except Exception as err:  # json, numpy's memmap and tensordict each raise their own types
+            raise CheckpointError(
+                f"expert buffer {directory / 'buffer'} is corrupt or unreadable ({type(err).__name__}: {err}). "
+                f"Nothing was changed. Rebuild it with restart_stage=expert"
+            ) from err
         if not in_memory:
             return on_disk
         buffer = cls(directory, in_memory=True, capacity=max(1, rows), **kwargs)
@@ -230,21 +191,24 @@ def collect_expert_episodes(
     episode_offset: int = 0,
     subset_id: int = 0,
     horizon: int | None = None,
+    label_rules: Sequence[str] = LABEL_RULES,
     progress: bool = False,
 ) -> tuple[TensorDict, list[dict[str, Any]], dict[str, float]]:
     """Roll out ``expert`` for ``num_episodes`` on ``env`` and label every step.
 
     ``horizon`` is the memory horizon of the contexts the student's embeddings are taken with (see the module
-    docstring).
+    docstring). ``label_rules`` are the rules labelled (``memctrl.labels``); each must be one ``env`` supports.
 
     Returns:
         a flat TensorDict (``embedding_paper`` / ``embedding_hindsight`` (N, D), ``label_paper`` /
         ``label_hindsight`` / ``valid`` (N, 1), ``episode_id`` / ``step`` / ``subset_id`` (N, 1)), the matching
         text rows, and summary statistics.
     """
+    for rule in label_rules:
+        check_rule(rule, env)
     rng = np.random.default_rng(seed)
     rows: list[dict[str, Any]] = []
-    embeddings: dict[str, list[torch.Tensor]] = {rule: [] for rule in LABEL_RULES}
+    embeddings: dict[str, list[torch.Tensor]] = {rule: [] for rule in label_rules}
     successes = 0
     for e in tqdm(range(num_episodes), desc="expert", disable=not progress, leave=False):
         index = (
@@ -277,11 +241,13 @@ def collect_expert_episodes(
             progress = max(progress, float(info["task_progress"]))
         success = bool(info["task_success"])
         successes += success
-        paper, hindsight = label_episode(steps, success, instruction, horizon)
-        labels = {"paper": paper, "hindsight": hindsight}
-        for rule in LABEL_RULES:
-            if rule != LABEL_RULES[0] and not backbone.embeds_context:
-                embeddings[rule] += embeddings[LABEL_RULES[0]][-len(steps) :]  # the same inputs
+        labels = {"paper": paper_labels(steps, success)}
+        if "hindsight" in label_rules:
+            labels["hindsight"] = hindsight_labels(steps, instruction, action_target=env.action_target,
+                                                   horizon=horizon)  # fmt: skip
+        for rule in label_rules:
+            if rule != label_rules[0] and not backbone.embeds_context:
+                embeddings[rule] += embeddings[label_rules[0]][-len(steps) :]  # the same inputs
                 continue
             embeddings[rule] += _embed_with_context(
                 backbone, observations, steps, instruction, labels[rule], horizon
@@ -299,8 +265,7 @@ def collect_expert_episodes(
                     "feedback": step["feedback"],
                     "valid": step["valid"],
                     "episode_success": success,
-                    "label_paper": paper[t],
-                    "label_hindsight": hindsight[t],
+                    **{f"label_{rule}": labels[rule][t] for rule in label_rules},
                 }
             )
     n = len(rows)
@@ -314,10 +279,9 @@ def collect_expert_episodes(
                 f"embedding_{rule}": torch.stack(embeddings[rule])
                 if rows
                 else torch.zeros(0, backbone.embedding_dim)
-                for rule in LABEL_RULES
+                for rule in label_rules
             },  # fmt: skip
-            "label_paper": column("label_paper"),
-            "label_hindsight": column("label_hindsight"),
+            **{f"label_{rule}": column(f"label_{rule}") for rule in label_rules},
             "valid": column("valid"),
             "episode_id": column("episode_id", torch.int64),
             "step": column("step", torch.int64),

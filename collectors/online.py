@@ -40,11 +40,11 @@ class MemoryEnvFactory:
     group_size: int = 1
 
     def __call__(self, seed: int = 0) -> Any:
-        from memctrl.envs.memory_env import MemoryControlEnv
+        from memctrl.factories import make_memory_env
 
-        return MemoryControlEnv.from_config(OmegaConf.create(self.cfg), eval_set=self.eval_set, split=self.split,
-                                            text_observation=self.text_observation, seed=seed,
-                                            group_size=self.group_size)  # fmt: skip
+        return make_memory_env(OmegaConf.create(self.cfg), eval_set=self.eval_set, split=self.split,
+                               text_observation=self.text_observation, seed=seed,
+                               group_size=self.group_size)  # fmt: skip
 
 
 def make_online_collector(
@@ -68,7 +68,7 @@ def make_online_collector(
         episodes_per_batch: complete episodes per yielded batch (over all workers).
         num_workers: worker processes; 1 collects in this process.
         sync: ``MultiSyncCollector`` (every worker contributes to each batch) or ``MultiAsyncCollector``.
-        backend: ``"local"`` processes or a ``"ray"`` cluster (``pip install -e '.[ray]'``).
+        backend: ``"local"`` processes or a ``"ray"`` cluster (``pip install 'memctrl[ray]'``).
         seed: worker w's env is seeded ``seed + w``.
     """
     if backend not in BACKENDS:
@@ -89,6 +89,15 @@ def make_online_collector(
         )
     if backend == "ray":
         from torchrl.collectors.distributed import RayCollector
+
+        try:
+            import ray  # noqa: F401  (RayCollector imports it only when it starts)
+        except ImportError as err:
+            from memctrl.errors import MissingDependencyError
+
+            raise MissingDependencyError(
+                "collector.backend=ray needs the ray package: pip install 'memctrl[ray]' (or collector.backend=local)"
+            ) from err
 
         # RayCollector's sync mode torch.stack()s the workers' batches, which differ in length (complete episodes)
         # and would hold num_workers * episodes_per_batch episodes: each yielded batch is one worker's instead.

@@ -7,7 +7,6 @@ numbers loaded with ``torch.load(..., weights_only=True)``: no pickle of arbitra
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from pathlib import Path
@@ -15,10 +14,10 @@ from typing import Any
 
 import torch
 
-STATE_FILE = "state.json"
+from memctrl.errors import MemCtrlError
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(MemCtrlError, RuntimeError):
     """A checkpoint that cannot be read: names the file and how to start its stage afresh."""
 
 
@@ -61,35 +60,14 @@ def load_checkpoint(path: Path, stage: str) -> dict[str, Any]:
         ) from err
 
 
-class RunState:
-    """Which stages of a run are finished, in ``<output_dir>/state.json``."""
+def file_digest(path: Path) -> str | None:
+    """The sha256 of a file's content (``None`` if it does not exist)."""
+    import hashlib
 
-    def __init__(self, output_dir: Path) -> None:
-        self.path = output_dir / STATE_FILE
-        self.done: list[str] = []
-        if self.path.is_file():
-            try:
-                self.done = json.loads(self.path.read_text())["done"]
-            except (json.JSONDecodeError, KeyError) as err:
-                raise CheckpointError(
-                    f"{self.path} is corrupt ({err}); delete it to redo every stage (finished stages' files stay)"
-                ) from err
-
-    def is_done(self, stage: str) -> bool:
-        return stage in self.done
-
-    def start(self, stage: str) -> None:
-        self._write(running=stage)
-
-    def mark_done(self, stage: str) -> None:
-        if stage not in self.done:
-            self.done.append(stage)
-        self._write(running=None)
-
-    def forget(self, stage: str) -> None:
-        if stage in self.done:
-            self.done.remove(stage)
-        self._write(running=None)
-
-    def _write(self, running: str | None) -> None:
-        atomic_write_text(self.path, json.dumps({"done": self.done, "running": running}))
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from memctrl.checkpoint import atomic_write_text
+from memctrl.methods import canonical
 from memctrl.metrics import paired_comparisons
 from memctrl.report import paired_table
 
@@ -33,7 +34,8 @@ FREE_KEYS = {"seed", "output_dir", "stage", "restart_stage", "progress", "torch_
 
 
 def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
-    """Each run's ``results.json`` (a run directory or the file itself), checked to differ only in free keys."""
+    """Each run's ``results.json`` (a run directory or the file itself), checked to differ only in free keys.
+    Method names from before the rename are mapped to today's (``memctrl.methods.LEGACY_NAMES``)."""
     if len(paths) < 2:
         raise ValueError(f"compare needs at least 2 runs, got {len(paths)}")
     runs = []
@@ -43,7 +45,10 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
             raise FileNotFoundError(
                 f"no results.json at {file}: run `python -m memctrl.train output_dir={path}` first"
             )
-        runs.append(json.loads(file.read_text()))
+        run = json.loads(file.read_text())
+        # Runs made before the method rename name head_paper "head_offline": read them under today's names.
+        run["methods"] = {canonical(name): value for name, value in run.get("methods", {}).items()}
+        runs.append(run)
     first = _flat(runs[0].get("config", {}))
     for path, run in zip(paths[1:], runs[1:], strict=True):
         config = _flat(run.get("config", {}))

@@ -1,29 +1,140 @@
-"""Evaluate gates (none, complete, simple, μ heads, random, novelty) on BabyAI-EB's (or EmbodiedBench's) subsets.
+"""Evaluate methods (``memctrl.methods``: rule gates, learned heads, controls) on every subset, and report them.
 
-``python -m memctrl.evaluate output_dir=runs/x`` evaluates the heads saved under ``runs/x/heads`` and every
-baseline, and writes ``runs/x/evaluate/results.{json,md}`` (the training run's own ``results.json`` is left as it
-is); ``'eval.methods=[none,head_rl]'`` or ``memory.horizon=8`` narrow or change it, and ``eval.split=val`` plays
-BabyAI-EB's held-out validation split instead (into ``runs/x/evaluate_val/``). Methods already evaluated at a
-horizon are read back from ``runs/x/eval/``. The same functions serve the ``eval`` stage of ``memctrl.train``.
+``python -m memctrl.evaluate output_dir=runs/x`` evaluates ``eval.methods`` with the heads saved under
+``runs/x/heads`` and writes ``runs/x/evaluate/results.{json,md}`` (the training run's own ``results.json`` is left
+as it is); ``'eval.methods=[none,head_rl]'`` or ``memory.horizon=4`` narrow or change it, and ``eval.split=val``
+plays BabyAI-EB's held-out validation split (into ``runs/x/evaluate_val/``). The ``eval`` stage of
+``memctrl.train`` calls :func:`evaluate_methods`.
+
+Each method's summary is cached in ``<output_dir>/eval/<split>_<horizon>/<method>.json`` under a key made of
+everything that can change it (:func:`cache_key`): the gate and its head file's content hash, the backbone, env,
+memory, reward and eval settings, the seed and the split. A cached summary is reused only when its key matches;
+otherwise the method is evaluated again and the file replaced.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from memctrl.backbones.base import Backbone
+from memctrl.checkpoint import CheckpointError, atomic_write_text, file_digest
 from memctrl.envs.memory_env import MemoryControlEnv
+from memctrl.errors import run_cli
 from memctrl.experts.results import summarize_results, write_episode_result
-from memctrl.metrics import EpisodeRecord
+from memctrl.factories import log_metrics, make_backbone, make_memory_env, make_method_gate
+from memctrl.methods import METHODS, evaluation_order
+from memctrl.metrics import EpisodeRecord, paired_comparisons, summarize
+from memctrl.parallel import run_jobs
+from memctrl.report import write_results
+
+log = logging.getLogger(__name__)
+# The config blocks whose values change what an evaluated gate scores.
+CACHE_BLOCKS = ("backbone", "env", "memory", "reward", "subsets", "seed")
+CACHE_EVAL_KEYS = ("episodes", "split", "num_envs", "novelty_threshold")
+
+
+def evaluate_methods(
+    cfg: DictConfig, *, backbone: Backbone | None = None, logger: Any = None, report_dir: Path | None = None
+) -> dict[str, Any]:
+    """Evaluate ``cfg.eval.methods`` (and the horizon sweep ``cfg.eval.horizons``) and write ``results.json`` /
+    ``results.md`` under ``report_dir`` (default: the output directory). Returns the results."""
+    output_dir = Path(cfg.output_dir)
+    backbone = backbone if backbone is not None else make_backbone(cfg.backbone)
+    methods = list(cfg.eval.methods)
+    results: dict[str, Any] = {"methods": _evaluate(cfg, backbone, methods, output_dir)}
+    paired = paired_comparisons(results["methods"])  # each head against its rivals, episode by episode
+    if paired:
+        results["paired"] = paired
+    sweep = {}
+    # The sweep's columns: the training horizon (already evaluated above) among the swept ones, in order.
+    horizons = list(cfg.eval.horizons)
+    if horizons and cfg.memory.horizon not in horizons:
+        horizons = sorted(horizons + [cfg.memory.horizon], key=lambda h: float("inf") if h is None else h)
+    for horizon in horizons:
+        swept = OmegaConf.merge(cfg, {"memory": {"horizon": horizon}})
+        sweep["unlimited" if horizon is None else str(horizon)] = _evaluate(swept, backbone, methods, output_dir)
+    if sweep:
+        results["sweep"] = sweep
+    results["config"] = OmegaConf.to_container(cfg, resolve=True)
+    write_results(results, report_dir or output_dir, cfg.subsets)
+    for name, metrics in results["methods"].items():
+        log_metrics(logger, {f"eval/{name}_success": metrics["success"]["avg"],
+                             f"eval/{name}_kept_fraction": metrics["kept_fraction"]}, 0)  # fmt: skip
+    return results
+
+
+def cache_key(cfg: DictConfig, method: str, keep_rate: float | None) -> str:
+    """A digest of everything that can change ``method``'s evaluation under ``cfg``."""
+    spec = METHODS[method]
+    parts: dict[str, Any] = {name: OmegaConf.to_container(cfg, resolve=True)[name] for name in CACHE_BLOCKS}
+    parts["eval"] = {key: cfg.eval[key] for key in CACHE_EVAL_KEYS}
+    parts["workers"] = cfg.collector.num_workers  # the random controls' draws restart per worker job
+    parts["method"] = {"name": method, "gate": spec.gate, "keep_rate": keep_rate}
+    if spec.kind == "head":
+        head_dir = Path(cfg.output_dir) / "heads" / method
+        parts["head"] = {name: file_digest(head_dir / name) for name in ("config.json", "model.safetensors")}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], output_dir: Path) -> dict[str, dict]:
+    """Every method at ``cfg.memory.horizon``; each summary is cached as it finishes (resumable)."""
+    tag = "unlimited" if cfg.memory.horizon is None else f"h{cfg.memory.horizon}"
+    tag = tag if cfg.eval.split == "eval" else f"{cfg.eval.split}_{tag}"
+    out: dict[str, dict] = {}
+    for method in evaluation_order(methods):  # a random control copies its head's keep rate: heads go first
+        copies = METHODS[method].copies
+        keep_rate = out[copies]["kept_fraction"] if copies else None
+        key = cache_key(cfg, method, keep_rate)
+        path = output_dir / "eval" / tag / f"{method}.json"
+        cached = _read_cached(path)
+        if cached is not None and cached.get("key") == key:
+            out[method] = cached["summary"]
+            continue
+        if cached is not None:
+            log.info("re-evaluating %s: %s was computed with other settings or another head", method, path)
+        if cfg.collector.num_workers > 1:
+            jobs = [(method, keep_rate, [subset], path.parent / method) for subset in cfg.subsets]
+        else:
+            jobs = [(method, keep_rate, list(cfg.subsets), path.parent / method)]
+        records = [r for part in run_jobs(cfg, evaluate_method, jobs, backbone) for r in part]
+        out[method] = summarize(records, cfg.subsets)
+        atomic_write_text(path, json.dumps({"key": key, "summary": out[method]}))
+    return {m: out[m] for m in methods}
+
+
+def _read_cached(path: Path) -> dict | None:
+    if not path.is_file():
+        return None
+    try:
+        cached = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointError(
+            f"cached evaluation {path} is corrupt ({err}). Nothing was changed. Delete it, or rerun with "
+            f"restart_stage=eval, to evaluate again"
+        ) from err
+    return cached if isinstance(cached, dict) and "summary" in cached else {}  # {}: an old, unkeyed cache
+
+
+def evaluate_method(
+    cfg: DictConfig, backbone: Backbone, method: str, keep_rate: float | None, subsets: list[str], results_dir: Path
+) -> list[EpisodeRecord]:
+    """One evaluation method on ``subsets`` (a job for ``run_jobs``)."""
+    gate = make_method_gate(cfg, method, embedding_dim=backbone.embedding_dim, keep_rate=keep_rate)
+    return evaluate_gate(cfg, gate, backbone, subsets=subsets, num_episodes=cfg.eval.episodes,
+                         ask_agent_keep=METHODS[method].ask_agent_keep, desc=method,
+                         results_dir=results_dir)  # fmt: skip
 
 
 def evaluate_gate(
@@ -37,7 +148,7 @@ def evaluate_gate(
     desc: str = "eval",
     results_dir: Path | None = None,
 ) -> list[EpisodeRecord]:
-    """Play the first ``num_episodes`` eval episodes of every subset with ``gate`` deciding b (deterministic).
+    """Play the first ``num_episodes`` episodes of ``cfg.eval.split`` of every subset with ``gate`` deciding b.
 
     The horizon is ``cfg.memory.horizon``. Each episode index is counted once; sub-episodes that wrap past the
     last index are dropped. The backbone is reseeded per subset, so every gate meets the same random numbers.
@@ -48,15 +159,8 @@ def evaluate_gate(
     for subset in subsets:
         # Every gate meets the same agent randomness on a subset, whichever process plays it.
         backbone.reseed(cfg.seed + list(cfg.subsets).index(subset))
-        env = MemoryControlEnv.from_config(
-            cfg,
-            backbone=backbone,
-            eval_set=subset,
-            split=cfg.eval.split,
-            episodes="sequential",
-            ask_agent_keep=ask_agent_keep,
-            num_envs=min(cfg.eval.num_envs, num_episodes),
-        )
+        env = make_memory_env(cfg, backbone=backbone, eval_set=subset, split=cfg.eval.split, episodes="sequential",
+                              ask_agent_keep=ask_agent_keep, num_envs=min(cfg.eval.num_envs, num_episodes))  # fmt: skip
         available = int(env.envs[0].number_of_episodes)
         if num_episodes > available:
             env.close()
@@ -101,12 +205,7 @@ def _play(
                     index = int(td["episode_index"][k].item())
                     if index < num_episodes and index not in done_episodes:
                         done_episodes[index] = EpisodeRecord(
-                            subset,
-                            index,
-                            bool(nxt["task_success"][k].item() > 0.5),
-                            steps[k],
-                            kept[k],
-                            invalid[k],
+                            subset, index, bool(nxt["task_success"][k].item() > 0.5), steps[k], kept[k], invalid[k]
                         )
                         bar.update(1)
                         if results_dir is not None:
@@ -117,15 +216,18 @@ def _play(
     return [done_episodes[i] for i in sorted(done_episodes)]
 
 
-@hydra.main(config_path="../configs", config_name="default", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    from memctrl.train import evaluate_methods, validate_config
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """The standalone evaluation: ``evaluate_methods`` into ``<output_dir>/evaluate[_<split>]``."""
+    from memctrl.config import validate_config
 
     validate_config(cfg)
     split = cfg.eval.split
-    evaluate_methods(
-        cfg, report_dir=Path(cfg.output_dir) / ("evaluate" if split == "eval" else f"evaluate_{split}")
-    )
+    return evaluate_methods(cfg, report_dir=Path(cfg.output_dir) / ("evaluate" if split == "eval" else f"evaluate_{split}"))
+
+
+@hydra.main(config_path="pkg://configs", config_name="default", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    run_cli(evaluate, cfg)
 
 
 if __name__ == "__main__":

@@ -1,100 +1,152 @@
-"""Small ``make_*`` factories and config validation for ``memctrl.train`` (sota-implementations style)."""
+"""Small ``make_*`` factories for the entry points (sota-implementations style): one explicit branch per kind.
+
+This is the only module that knows every kind of backbone, env and expert, so the library below it (backbones,
+envs, experts, collectors, losses) never imports a sibling to build one: the import graph has no cycle.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from memctrl.backbones import BACKBONE_KINDS
-from memctrl.envs.factory import ENV_KINDS
+from memctrl.backbones.base import Backbone
+from memctrl.envs.memory_env import MemoryControlEnv
+from memctrl.errors import MissingDependencyError
 
-STAGES = ("all", "expert", "offline", "online", "eval")
+BACKBONE_KINDS = ("planner", "hf")
+ENV_KINDS = ("babyai_eb", "eb_alfred", "eb_habitat")
 EXPERT_KINDS = ("oracle", "openai", "hf")
-LABELS = ("paper", "hindsight")
-LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "")
-METHODS = (
-    "none", "complete", "simple", "head_offline", "head_rl", "head_hindsight",
-    "random_offline", "random_rl", "random_hindsight", "novelty",
-)  # fmt: skip
 
 
-# Evaluated heads and their directories under <output_dir>/heads.
-HEADS = {"head_offline": "offline", "head_rl": "rl", "head_hindsight": "offline_hindsight"}
+def make_backbone(cfg: Any) -> Backbone:
+    """The frozen agent of the ``backbone:`` block's ``kind``."""
+    if cfg.kind == "planner":
+        from memctrl.envs.babyai.planner import PlannerBackbone
 
-
-def _choice(value: Any, valid: tuple, name: str) -> None:
-    if value not in valid:
-        raise ValueError(f"{name}={value!r} is not valid; choose one of {list(valid)}")
-
-
-def validate_config(cfg: DictConfig) -> None:
-    """Fail at start-up, naming the valid choices, on any unknown choice or impossible value."""
-    from losses.reinforce import BASELINES
-    from memctrl.envs import SUBSETS
-    from memctrl.envs.babyai_eb import EVAL_EPISODES
-
-    _choice(cfg.stage, STAGES, "stage")
-    _choice(cfg.env.kind, ENV_KINDS, "env.kind")
-    _choice(cfg.backbone.kind, BACKBONE_KINDS, "backbone.kind")
-    _choice(cfg.expert.kind, EXPERT_KINDS, "expert.kind")
-    _choice(cfg.expert.labels, LABELS, "expert.labels")
-    _choice(cfg.logger.backend, LOGGER_BACKENDS, "logger.backend")
-    _choice(cfg.online.baseline, BASELINES, "online.baseline")
-    _choice(cfg.online.init, ("scratch", "offline", *LABELS), "online.init")
-    group, num_envs = cfg.online.group_size, cfg.env.num_envs
-    if not isinstance(group, int) or group < 1 or num_envs % group:
-        raise ValueError(
-            f"online.group_size={group!r} must be a positive int dividing env.num_envs={num_envs}"
+        return PlannerBackbone(
+            embedding_dim=cfg.embedding_dim,
+            p_random_action=cfg.p_random_action,
+            p_hallucinate=cfg.p_hallucinate,
+            p_distract=cfg.p_distract,
+            embed_action=cfg.embed_action,
+            seed=cfg.seed,
         )
-    if group > 1 and num_envs // group < len(cfg.subsets):
-        raise ValueError(
-            f"online.group_size={group} with env.num_envs={num_envs} gives {num_envs // group} groups of envs, "
-            f"fewer than the {len(cfg.subsets)} subsets (each group plays one subset): raise env.num_envs to "
-            f"{group * len(cfg.subsets)} or more"
+    if cfg.kind == "hf":
+        from memctrl.backbones.hf import HFBackbone
+
+        return HFBackbone.from_config(cfg)
+    raise ValueError(f"backbone.kind={cfg.kind!r} is not one of {list(BACKBONE_KINDS)}")
+
+
+def needs_images(cfg: DictConfig) -> bool:
+    """Whether the run's agent or expert reads pixels (an MLLM), so BabyAI-EB must render ``head_rgb``."""
+    return cfg.backbone.kind == "hf" or cfg.expert.kind != "oracle"
+
+
+def make_embodied_env(cfg: Any, *, eval_set: str, split: str, render: bool = False) -> Any:
+    """One embodied env for subset ``eval_set`` of ``split`` from the ``env:`` block; ``render``: BabyAI-EB draws
+    ``head_rgb`` (EmbodiedBench's simulators always do)."""
+    if cfg.kind == "babyai_eb":
+        from memctrl.envs.babyai import BabyAIEBEnv
+
+        return BabyAIEBEnv(eval_set=eval_set, split=split, seed=cfg.seed, resolution=cfg.resolution, render=render)
+    if cfg.kind in ("eb_alfred", "eb_habitat"):
+        from memctrl.envs.embodiedbench import make_embodiedbench_env
+
+        return make_embodiedbench_env(cfg.kind, eval_set=eval_set, split=split, resolution=cfg.resolution)
+    raise ValueError(f"env.kind={cfg.kind!r} is not one of {list(ENV_KINDS)}")
+
+
+def make_memory_env(
+    cfg: DictConfig,
+    *,
+    backbone: Backbone | None = None,
+    eval_set: str | Sequence[str],
+    split: str,
+    episodes: Literal["sequential", "random"] | None = None,
+    group_size: int = 1,
+    ask_agent_keep: bool = False,
+    text_observation: bool = True,
+    num_envs: int | None = None,
+    seed: int | None = None,
+    render: bool | None = None,
+    wrap: Callable[[Any], Any] | None = None,
+) -> MemoryControlEnv:
+    """``MemoryControlEnv`` from a composed config (``env``, ``backbone``, ``memory``, ``reward``).
+
+    Args:
+        cfg: the run's config.
+
+    Keyword Args:
+        backbone: the frozen agent (built from ``cfg.backbone`` when ``None``).
+        eval_set: the subset, or a list that spreads the sub-episodes over several subsets, round-robin by block
+            of ``group_size``.
+        split: ``"train"``, ``"val"`` or ``"eval"``.
+        episodes: the episode order; ``None`` is random on train, sequential otherwise.
+        group_size, ask_agent_keep, text_observation: ``MemoryControlEnv``'s arguments.
+        num_envs: sub-episodes (default ``cfg.env.num_envs``).
+        seed: the episode-order seed (default ``cfg.seed``).
+        render: BabyAI-EB draws ``head_rgb`` (default: when the agent or expert reads pixels).
+        wrap: applied to each embodied env (e.g. a recorder).
+    """
+    eval_sets = [eval_set] if isinstance(eval_set, str) else list(eval_set)
+    num_envs = num_envs or cfg.env.num_envs
+    render = needs_images(cfg) if render is None else render
+    envs = [
+        make_embodied_env(cfg.env, eval_set=eval_sets[k // group_size % len(eval_sets)], split=split, render=render)
+        for k in range(num_envs)
+    ]
+    if wrap is not None:
+        envs = [wrap(env) for env in envs]
+    return MemoryControlEnv(
+        envs,
+        backbone if backbone is not None else make_backbone(cfg.backbone),
+        horizon=cfg.memory.horizon,
+        episodes=episodes or ("random" if split == "train" else "sequential"),
+        group_size=group_size,
+        memory_rule=cfg.env.memory_rule,
+        ask_agent_keep=ask_agent_keep,
+        text_observation=text_observation,
+        success_weight=cfg.reward.success_weight,
+        valid_weight=cfg.reward.valid_weight,
+        valid_offset=cfg.reward.valid_offset,
+        seed=cfg.seed if seed is None else seed,
+    )
+
+
+def make_expert(cfg: DictConfig, output_dir: Path, *, seed: int) -> Any:
+    """The labelling expert of ``expert.kind``, failing at ``expert.p_random`` (seeded by ``seed``)."""
+    from collectors.expert import FallibleExpert
+
+    expert = cfg.expert
+    if expert.kind == "oracle":
+        from memctrl.envs.babyai import OracleExpert
+
+        base = OracleExpert()  # deterministic; the failures come from FallibleExpert
+    elif expert.kind == "openai":
+        from memctrl.experts.api import OpenAIExpert
+
+        base = OpenAIExpert(
+            base_url=expert.base_url,
+            model=expert.model,
+            cache_dir=expert.cache_dir or output_dir / "expert" / "cache",
+            api_key_env=expert.api_key_env,
+            max_requests=expert.max_requests,
+            timeout_s=expert.timeout_s,
+            max_retries=expert.max_retries,
+            temperature=expert.temperature,
+            max_tokens=expert.max_tokens,
         )
-    if cfg.online.baseline == "loo" and group < 2:
-        raise ValueError("online.baseline=loo compares rollouts of one episode: set online.group_size >= 2")
-    if cfg.online.init in LABELS and cfg.online.init != cfg.expert.labels and not cfg.offline.compare_labels:
-        raise ValueError(
-            f"online.init={cfg.online.init} starts from the head trained on {cfg.online.init} labels, which only "
-            f"offline.compare_labels=true trains when expert.labels={cfg.expert.labels}; set one of them"
-        )
-    _choice(cfg.collector.backend, ("local", "ray"), "collector.backend")
-    if cfg.collector.backend == "ray" and cfg.collector.num_workers > 1 and cfg.collector.sync:
-        raise ValueError("collector.backend=ray with collector.num_workers > 1 needs collector.sync=false")
-    if cfg.collector.num_workers < 1:
-        raise ValueError(f"collector.num_workers must be >= 1, got {cfg.collector.num_workers}")
-    _choice(cfg.restart_stage, (None, "expert", "offline", "online", "eval"), "restart_stage")
-    for subset in cfg.subsets:
-        _choice(subset, SUBSETS, "subsets[...]")
-    for method in cfg.eval.methods:
-        _choice(method, METHODS, "eval.methods[...]")
-    _choice(cfg.eval.split, ("eval", "val") if cfg.env.kind == "babyai_eb" else ("eval",), "eval.split")
-    if cfg.env.kind == "babyai_eb" and not 1 <= cfg.eval.episodes <= EVAL_EPISODES:
-        raise ValueError(
-            f"eval.episodes={cfg.eval.episodes}: each BabyAI-EB eval split holds {EVAL_EPISODES} episodes; "
-            f"choose eval.episodes in [1, {EVAL_EPISODES}]"
-        )
-    for h in [cfg.memory.horizon, *cfg.eval.horizons]:
-        if h is not None and (not isinstance(h, int) or h < 1):
-            raise ValueError(f"a horizon must be a positive int or null (unlimited), got {h!r}")
-    if cfg.backbone.kind == "hf" and not cfg.backbone.model:
-        raise ValueError("backbone.kind=hf needs backbone.model=<hub id or local directory>")
-    if cfg.backbone.kind == "hf" and cfg.env.kind == "babyai_eb" and not cfg.env.render:
-        raise ValueError(
-            "backbone.kind=hf reads images: set env.render=true (BabyAI-EB renders head_rgb only then)"
-        )
-    for key in (
-        "expert.p_random",
-        "backbone.p_random_action",
-        "backbone.p_hallucinate",
-        "backbone.p_distract",
-    ):
-        value = OmegaConf.select(cfg, key)
-        if not 0.0 <= value <= 1.0:
-            raise ValueError(f"{key} must lie in [0, 1], got {value}")
+    elif expert.kind == "hf":
+        from memctrl.experts.hf import HFExpert
+
+        base = HFExpert(make_backbone(expert.backbone))
+    else:
+        raise ValueError(f"expert.kind={expert.kind!r} is not one of {list(EXPERT_KINDS)}")
+    return FallibleExpert(base, p_random=expert.p_random, seed=seed)
 
 
 def make_logger(cfg: DictConfig, output_dir: Path) -> Any:
@@ -108,15 +160,11 @@ def make_logger(cfg: DictConfig, output_dir: Path) -> Any:
             cfg.logger.backend,
             logger_name=str(output_dir / "logs"),
             experiment_name="memctrl",
-            wandb_kwargs={
-                "project": cfg.logger.project,
-                "save_dir": str(output_dir / "logs"),
-                "offline": True,
-            },
+            wandb_kwargs={"project": cfg.logger.project, "save_dir": str(output_dir / "logs"), "offline": True},
         )
     except ImportError as err:
-        raise ImportError(
-            f"logger.backend={cfg.logger.backend!r} needs its package: pip install -e '.[{cfg.logger.backend}]' "
+        raise MissingDependencyError(
+            f"logger.backend={cfg.logger.backend!r} needs its package: pip install 'memctrl[{cfg.logger.backend}]' "
             f'(or logger.backend=csv / logger.backend="")'
         ) from err
 
@@ -127,27 +175,22 @@ def log_metrics(logger: Any, metrics: dict[str, float], step: int) -> None:
             logger.log_scalar(name, float(value), step=step)
 
 
-def make_expert(cfg: DictConfig, output_dir: Path, *, seed: int) -> Any:
-    """The labelling expert of ``expert.kind``, with the configured failure rate seeded by ``seed``."""
-    from collectors.expert import FallibleExpert
-    from memctrl.experts import make_expert as make_base_expert
-
-    return FallibleExpert(make_base_expert(cfg.expert, output_dir=output_dir), p_random=cfg.expert.p_random,
-                          seed=seed)  # fmt: skip
-
-
-def make_method_gate(
-    cfg: DictConfig, method: str, *, embedding_dim: int, keep_rate: float | None = None
-) -> Any:
-    """The policy that evaluation method ``method`` (one of ``METHODS``) runs: a saved head from
-    ``<output_dir>/heads``, ``random`` at ``keep_rate`` (the copied head's keep rate), or a baseline gate."""
+def make_method_gate(cfg: DictConfig, method: str, *, embedding_dim: int, keep_rate: float | None = None) -> Any:
+    """The policy that evaluation method ``method`` runs: its saved head from ``<output_dir>/heads/<method>``,
+    a random control at ``keep_rate`` (the copied head's), or a rule gate."""
+    from memctrl.checkpoint import CheckpointError
     from memctrl.gates import make_gate
     from memctrl.heads import MemoryHead
+    from memctrl.methods import METHODS
 
-    if method in HEADS:
-        head = MemoryHead.from_pretrained(Path(cfg.output_dir) / "heads" / HEADS[method])
+    spec = METHODS[method]
+    if spec.kind == "head":
+        try:
+            head = MemoryHead.from_pretrained(Path(cfg.output_dir) / "heads" / method)
+        except CheckpointError as err:
+            raise CheckpointError(f"{err}. To train it again, rerun with restart_stage={spec.stage}") from err
         head.check_backbone(embedding_dim)
         return make_gate("head", head=head)
-    if method.startswith("random_"):
-        return make_gate("random", keep_rate=keep_rate, seed=cfg.seed)
-    return make_gate(method, novelty_threshold=cfg.eval.novelty_threshold)
+    if spec.gate in ("random", "random_first"):
+        return make_gate(spec.gate, keep_rate=keep_rate, seed=cfg.seed)
+    return make_gate(spec.gate, novelty_threshold=cfg.eval.novelty_threshold)

@@ -4,10 +4,17 @@
 - ``simple``: the agent itself is asked (the env's ``agent_keep``, μ_Simple of the paper);
 - ``head``: μ, thresholded at p = 0.5 at evaluation, sampled while training online;
 - ``random``: keep with probability p, set to a given head's keep rate (a control any learned gate must beat);
-- ``novelty``: keep iff the embedding's cosine similarity to every kept entry is below a threshold.
+- ``random_first``: ``random``, except that the first step of an episode is always kept (the start is where an
+  agent most needs a memory, so a random control that keeps it is the fairer one);
+- ``novelty``: keep iff the embedding's cosine similarity to every kept entry is below a threshold;
+- ``rule``: :func:`keep_rule`, a hand-written rule on what the agent can know (the env computes it as
+  ``rule_keep``). It is the strongest gate here that does not learn.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -15,8 +22,21 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from memctrl.heads import MemoryHead, make_memory_actor
+from memctrl.memory import MemoryEntry
 
-GATES = ("none", "complete", "simple", "head", "random", "novelty")
+GATES = ("none", "complete", "simple", "head", "random", "random_first", "novelty", "rule")
+
+
+def keep_rule(observation: dict[str, Any], context: Sequence[MemoryEntry], action: str, *, first: bool) -> bool:
+    """Keep the first step, any view showing an object that no context entry shows, and any step whose effect
+    later views will not show (passing a door, putting something down).
+
+    It reads only what the agent is given: the view's ``objects`` (what its description lists), the context it
+    holds and the action it proposes.
+    """
+    shown = {obj["name"] for entry in context for obj in entry.observation.get("objects", ())}
+    new = any(obj["name"] not in shown for obj in observation.get("objects", ()))
+    return first or new or action.startswith(("go through the ", "put down"))
 
 
 class _Constant(nn.Module):
@@ -45,6 +65,11 @@ class _Bernoulli(nn.Module):
 
     def forward(self, embedding: torch.Tensor) -> torch.Tensor:
         return (torch.rand((*embedding.shape[:-1], 1), generator=self.generator) < self.p).float()
+
+
+class _BernoulliKeepFirst(_Bernoulli):
+    def forward(self, first_step: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(super().forward(first_step), first_step.float())
 
 
 class _Copy(nn.Module):
@@ -88,10 +113,14 @@ def make_gate(
         return _Gate(_Copy(), "agent_keep")
     if name == "novelty":
         return _Gate(_Threshold(novelty_threshold), "max_similarity")
-    if name == "random":
+    if name == "rule":
+        return _Gate(_Copy(), "rule_keep")
+    if name in ("random", "random_first"):
         if keep_rate is None or not 0.0 <= keep_rate <= 1.0:
-            raise ValueError(f"the random gate needs keep_rate in [0, 1], got {keep_rate!r}")
-        return _Gate(_Bernoulli(keep_rate, seed), "embedding")
+            raise ValueError(f"the {name} gate needs keep_rate in [0, 1], got {keep_rate!r}")
+        if name == "random":
+            return _Gate(_Bernoulli(keep_rate, seed), "embedding")
+        return _Gate(_BernoulliKeepFirst(keep_rate, seed), "first_step")
     if name == "head":
         if head is None:
             raise ValueError("the head gate needs a trained MemoryHead (head=...)")

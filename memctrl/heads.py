@@ -12,11 +12,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Binary
 from torchrl.modules import ProbabilisticActor
+
+from memctrl.checkpoint import CheckpointError, atomic_write_bytes, atomic_write_text
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -28,7 +30,6 @@ class MemoryHeadConfig:
 
     embedding_dim: int
     hidden_dim: int = 256
-    dropout: float = 0.0
 
 
 class MemoryHead(nn.Module):
@@ -39,7 +40,6 @@ class MemoryHead(nn.Module):
 
     Keyword Args:
         hidden_dim: width of the two hidden layers.
-        dropout: dropout after each hidden layer (0 disables it).
 
     Examples:
         >>> head = MemoryHead(64, hidden_dim=32)
@@ -47,16 +47,14 @@ class MemoryHead(nn.Module):
         torch.Size([5, 1])
     """
 
-    def __init__(self, embedding_dim: int, *, hidden_dim: int = 256, dropout: float = 0.0) -> None:
+    def __init__(self, embedding_dim: int, *, hidden_dim: int = 256) -> None:
         super().__init__()
-        self.config = MemoryHeadConfig(embedding_dim, hidden_dim, dropout)
+        self.config = MemoryHeadConfig(embedding_dim, hidden_dim)
         self.net = nn.Sequential(
             nn.Linear(embedding_dim, hidden_dim),
             nn.ReLU(),
-            nn.Dropout(dropout),
             nn.Linear(hidden_dim, hidden_dim),
             nn.ReLU(),
-            nn.Dropout(dropout),
             nn.Linear(hidden_dim, 1),
         )
 
@@ -76,27 +74,34 @@ class MemoryHead(nn.Module):
             )
 
     def save_pretrained(self, directory: str | Path) -> Path:
-        """Write ``config.json`` and ``model.safetensors`` under ``directory``."""
+        """Write ``config.json`` and ``model.safetensors`` under ``directory``, each atomically."""
         directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        (directory / CONFIG_NAME).write_text(json.dumps(asdict(self.config), indent=2))
         state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
-        save_file(state, str(directory / WEIGHTS_NAME))
+        atomic_write_bytes(directory / WEIGHTS_NAME, save(state))
+        atomic_write_text(directory / CONFIG_NAME, json.dumps(asdict(self.config), indent=2))
         return directory
 
     @classmethod
     def from_pretrained(cls, directory: str | Path) -> MemoryHead:
-        """Load a head written by ``save_pretrained`` (safetensors only: no pickle is read)."""
+        """Load a head written by ``save_pretrained`` (safetensors only: no pickle is read).
+
+        A missing, truncated or garbled file raises ``CheckpointError`` naming it.
+        """
         directory = Path(directory)
         missing = [n for n in (CONFIG_NAME, WEIGHTS_NAME) if not (directory / n).is_file()]
         if missing:
-            raise FileNotFoundError(
+            raise CheckpointError(
                 f"{directory} is not a saved memory head: missing {missing}; "
                 f"expected {CONFIG_NAME} and {WEIGHTS_NAME} written by MemoryHead.save_pretrained"
             )
-        config = MemoryHeadConfig(**json.loads((directory / CONFIG_NAME).read_text()))
-        head = cls(config.embedding_dim, hidden_dim=config.hidden_dim, dropout=config.dropout)
-        head.load_state_dict(load_file(str(directory / WEIGHTS_NAME)))
+        try:
+            config = MemoryHeadConfig(**json.loads((directory / CONFIG_NAME).read_text()))
+            head = cls(config.embedding_dim, hidden_dim=config.hidden_dim)
+            head.load_state_dict(load_file(str(directory / WEIGHTS_NAME)))
+        except Exception as err:  # safetensors, json and torch each raise their own types for a bad file
+            raise CheckpointError(
+                f"memory head {directory} is corrupt or unreadable ({type(err).__name__}: {err})"
+            ) from err
         return head
 
 

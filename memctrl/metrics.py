@@ -17,6 +17,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from memctrl.methods import METHODS, rivals
+
 
 @dataclass(frozen=True)
 class EpisodeRecord:
@@ -113,20 +115,9 @@ def pooled_paired_difference(
     return {"diff": mean, "ci95": [mean - half, mean + half], "episodes": n}
 
 
-def rivals(head: str) -> dict[str, str]:
-    """The baselines any learned gate ``head_X`` must beat, by name: ``none``, ``complete``, ``novelty`` and
-    ``random``, the random gate at the head's own keep rate (``random_X``)."""
-    return {
-        "none": "none",
-        "complete": "complete",
-        "novelty": "novelty",
-        "random": "random_" + head.removeprefix("head_"),
-    }
-
-
 def paired_comparisons(*runs: dict[str, dict]) -> dict[str, dict[str, dict]]:
-    """Every learned gate (``head_*``) against its ``rivals`` on the same episodes, in one run's ``methods``, or
-    pooled over several runs' (``pooled_paired_difference``). A comparison needs both gates' ``outcomes`` in
+    """Every learned head against its rivals (``memctrl.methods.rivals``) on the same episodes, in one run's
+    ``methods``, or pooled over several runs' (``pooled_paired_difference``). A comparison needs both gates' ``outcomes`` in
     every run: summaries evaluated before outcomes were recorded are skipped, and so is a head left with no
     rival."""
 
@@ -134,7 +125,7 @@ def paired_comparisons(*runs: dict[str, dict]) -> dict[str, dict[str, dict]]:
         return all("outcomes" in run.get(method, {}) for run in runs)
 
     out: dict[str, dict[str, dict]] = {}
-    for head in (m for m in runs[0] if m.startswith("head_") and recorded(m)):
+    for head in (m for m in runs[0] if m in METHODS and METHODS[m].kind == "head" and recorded(m)):
         comparisons = {
             name: pooled_paired_difference([(run[head]["outcomes"], run[method]["outcomes"]) for run in runs])
             for name, method in rivals(head).items()

@@ -34,7 +34,7 @@ def _in_worker(container: dict, job: Callable[..., Any], args: tuple) -> Any:
     global _WORKER_BACKBONE
     import torch
 
-    from memctrl.backbones import make_backbone
+    from memctrl.factories import make_backbone
 
     cfg = OmegaConf.create(container)
     if cfg.torch_threads:

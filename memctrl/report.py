@@ -86,9 +86,9 @@ def write_results(results: dict[str, Any], output_dir: Path, subsets: Sequence[s
             "and W = success · (1 − kept%/100) (%).", "", results_table(results["methods"], subsets)]  # fmt: skip
     if "paired" in results:
         text += ["", "## Paired differences (success points, the same episodes, 95% CI)", "",
-                 "Each head's success minus a baseline's, episode by episode; `random` is the random gate at that",
-                 "head's own keep rate. An interval above 0 is a significant win even where the two intervals above",
-                 "overlap.", "", paired_table(results["paired"])]  # fmt: skip
+                 "Each head's success minus a rival's, episode by episode; `random` is the random gate at that",
+                 "head's own keep rate, `random1` the same but always keeping the first step, `rule` the hand-written",
+                 "keep rule. An interval above 0 is a significant win even where the two intervals above overlap.", "", paired_table(results["paired"])]  # fmt: skip
     if "sweep" in results:
         text += ["", "## Horizon sweep (average success, %)", "", sweep_table(results["sweep"])]
         plot_sweep(results["sweep"], output_dir / "sweep.png")

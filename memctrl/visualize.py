@@ -34,24 +34,23 @@ from typing import Any
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from memctrl.backbones import make_backbone
-from memctrl.envs.factory import make_embodied_env
-from memctrl.envs.memory_env import MemoryControlEnv
-from memctrl.factories import METHODS, make_method_gate
+from memctrl.errors import run_cli
+from memctrl.factories import make_backbone, make_memory_env, make_method_gate
+from memctrl.methods import METHODS
 from memctrl.report import plot_sweep
 
 DPI = 100  # px per inch: every size below is in pixels
 # Learning curves: one 2 x 2 figure of CURVES_SIZE px.
 CURVES_SIZE = (1000, 700)  # px (width, height)
 CURVE_PANELS = (
-    ("offline BCE loss", "step", (("train/offline_loss", True), ("train/offline_hindsight_loss", False))),
+    ("offline BCE loss", "step", (("train/head_paper_loss", False), ("train/head_hindsight_loss", False))),
     (
         "offline accuracy",
         "step",
-        (("train/offline_accuracy", True), ("train/offline_hindsight_accuracy", False)),
+        (("train/head_paper_accuracy", False), ("train/head_hindsight_accuracy", False)),
     ),
     ("online return (per episode)", "iteration", (("rollout/return", True),)),
     ("online keep rate", "iteration", (("rollout/keep_rate", True),)),
@@ -86,11 +85,9 @@ def visualize(cfg: DictConfig) -> dict[str, Path]:
     written = {"learning_curves": plot_learning_curves(output_dir / "logs", plots / "learning_curves.png")}
     if "sweep" in results:
         written["sweep"] = plot_sweep(results["sweep"], plots / "sweep.png")
-    gate = OmegaConf.select(cfg, "viz.gate", default="head_rl")
+    gate = cfg.viz.gate
     if gate:
-        subset = OmegaConf.select(cfg, "viz.subset", default=cfg.env.eval_set)
-        index = OmegaConf.select(cfg, "viz.episode", default=0)
-        max_frames = OmegaConf.select(cfg, "viz.max_frames", default=30)
+        subset, index, max_frames = cfg.viz.subset, cfg.viz.episode, cfg.viz.max_frames
         episode = play_episode(cfg, gate, subset, index, results=results)
         path = plots / f"filmstrip_{gate}_{subset}_{index}.png"
         written["filmstrip"] = render_filmstrip(episode, path, max_frames=max_frames)
@@ -226,9 +223,10 @@ class _RecordingEnv:
 
 
 def _gate_policy(cfg: DictConfig, gate: str, *, embedding_dim: int, results: dict[str, Any]) -> Any:
-    """The policy for method ``gate`` as ``memctrl.train`` evaluates it; ``random_<x>`` keeps at ``head_<x>``'s
-    kept fraction in ``results`` (``results.json``) when it is there, else at 0.5."""
-    source = results.get("methods", {}).get("head_" + gate.removeprefix("random_"), {})
+    """The policy for method ``gate`` as ``memctrl.evaluate`` runs it; a random control keeps at its head's kept
+    fraction in ``results`` (``results.json``) when it is there, else at 0.5."""
+    copies = METHODS[gate].copies
+    source = results.get("methods", {}).get(copies, {}) if copies else {}
     return make_method_gate(
         cfg, gate, embedding_dim=embedding_dim, keep_rate=source.get("kept_fraction", 0.5)
     )
@@ -240,33 +238,24 @@ def play_episode(
     """Replay eval episode ``index`` of ``subset`` with ``gate`` deciding b (deterministically), rendered.
 
     Args:
-        cfg: the run's config; ``env.render`` is switched on here.
-        gate: one of ``memctrl.factories.METHODS``.
+        cfg: the run's config; the env renders ``head_rgb`` here whatever the agent reads.
+        gate: one of ``memctrl.methods.METHODS``.
         subset: the eval subset (``eval_set``).
         index: the episode, ``0 <= index < number_of_episodes`` of the eval split.
 
     Keyword Args:
         results: the run's ``results.json`` (for the random gates' keep rates).
     """
-    from memctrl.envs import SUBSETS
+    from memctrl.envs.babyai import SUBSETS
 
     if gate not in METHODS:  # before the backbone, which may be a 7B model
         raise ValueError(f"viz.gate={gate!r} is not a gate; choose one of {list(METHODS)} (or '' for none)")
     if subset not in SUBSETS:
         raise ValueError(f"viz.subset={subset!r} is not a subset; choose one of {list(SUBSETS)}")
-    cfg = OmegaConf.merge(cfg, {"env": {"render": True}})
     backbone = make_backbone(cfg.backbone)
     policy = _gate_policy(cfg, gate, embedding_dim=backbone.embedding_dim, results=results or {})
-    env = MemoryControlEnv.from_config(
-        cfg,
-        backbone=backbone,
-        eval_set=subset,
-        split="eval",
-        episodes="sequential",
-        num_envs=1,
-        ask_agent_keep=gate == "simple",
-        make_env=lambda env_cfg, **kwargs: _RecordingEnv(make_embodied_env(env_cfg, **kwargs)),
-    )
+    env = make_memory_env(cfg, backbone=backbone, eval_set=subset, split="eval", episodes="sequential", num_envs=1,
+                          ask_agent_keep=METHODS[gate].ask_agent_keep, render=True, wrap=_RecordingEnv)  # fmt: skip
     recorder, n = env.envs[0], env.envs[0].number_of_episodes
     if not 0 <= index < n:
         raise ValueError(f"viz.episode={index} is not an eval episode of {subset!r}: valid 0..{n - 1}")
@@ -383,9 +372,9 @@ def _pyplot() -> Any:
     return plt
 
 
-@hydra.main(config_path="../configs", config_name="default", version_base="1.3")
+@hydra.main(config_path="pkg://configs", config_name="default", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    for name, path in visualize(cfg).items():
+    for name, path in run_cli(visualize, cfg).items():
         print(f"{name}: {path}")
 
 

@@ -17,6 +17,11 @@ class CountingEnv:
     def __init__(self) -> None:
         self.contexts: list = []
 
+    @staticmethod
+    def action_target(action: str) -> str | None:
+        """What the hindsight label rule reads: the object after "the" ("pick up the red ball" -> "red ball")."""
+        return action.split(" the ", 1)[1] if " the " in action else None
+
     def reset(self, episode_index: int | None = None) -> dict:
         self.t = 0
         self.current_episode_index = episode_index or 0

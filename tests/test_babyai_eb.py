@@ -11,10 +11,10 @@ from hypothesis import strategies as st
 from minigrid.core.constants import COLOR_NAMES
 from minigrid.envs.babyai.core.verifier import GoToInstr, OpenInstr, PickupInstr, PutNextInstr
 
-from memctrl.envs import SUBSETS, BabyAIEBEnv, OracleExpert
-from memctrl.envs.babyai_eb import EVAL_EPISODES, MAX_INVALID, MAX_STEPS, SUCCESS_FEEDBACK, episode_seed
-from memctrl.envs.babyai_skills import manhattan
-from memctrl.envs.babyai_tasks import (
+from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv, OracleExpert
+from memctrl.envs.babyai.env import EVAL_EPISODES, MAX_INVALID, MAX_STEPS, SUCCESS_FEEDBACK, episode_seed
+from memctrl.envs.babyai.skills import manhattan
+from memctrl.envs.babyai.tasks import (
     NOTE_TEMPLATES,
     FitsKey,
     ForPurpose,

@@ -1,17 +1,21 @@
-"""Every YAML in configs/ composes, and bad values fail at start-up naming the valid choices."""
+"""Every YAML in configs/ composes, each config group's file holds every key its kind reads, and bad values fail
+at start-up naming the valid choices."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 
-from memctrl.factories import validate_config
+from memctrl.config import validate_config
+from memctrl.errors import ConfigError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-PRIMARY = sorted(p.stem for p in CONFIGS.glob("*.yaml"))
+PRIMARY = sorted(p.stem for p in CONFIGS.glob("*.yaml") if p.stem != "pretrain_agent")
 RECIPES = sorted(p.stem for p in (CONFIGS / "recipes").glob("*.yaml"))
+BACKBONES = sorted(p.stem for p in (CONFIGS / "backbone").glob("*.yaml"))
 
 
 def _compose(name: str = "default", overrides: list[str] | None = None):
@@ -25,10 +29,35 @@ def test_every_primary_config_composes_and_validates(name):
 
 
 @pytest.mark.parametrize("recipe", RECIPES)
-def test_every_recipe_composes_over_the_default(recipe):
+def test_every_recipe_composes_and_its_compute_note_matches_what_it_composes(recipe):
     cfg = _compose("default", [f"+recipes={recipe}"])
-    assert cfg.backbone.kind == "hf" and cfg.backbone.model
+    assert cfg.backbone.kind == "hf" and cfg.backbone.model and cfg.env.kind.startswith("eb_")
     validate_config(cfg)
+    note = (CONFIGS / "recipes" / f"{recipe}.yaml").read_text()
+    iterations, episodes = map(int, re.search(r"(\d+) iterations x (\d+) episodes", note).groups())
+    assert (iterations, episodes) == (cfg.online.iterations, cfg.online.episodes_per_batch)
+
+
+@pytest.mark.parametrize("backbone", [b for b in BACKBONES if b != "planner"])
+def test_every_hf_backbone_choice_holds_exactly_the_keys_hfbackbone_reads(backbone):
+    from memctrl.backbones.hf import HF_KEYS
+
+    cfg = _compose("default", [f"backbone={backbone}", "backbone.model=DIR"])
+    assert set(cfg.backbone) == {"kind", *HF_KEYS}
+    assert "p_distract" not in cfg.backbone  # no planner keys in an HF run
+
+
+def test_the_hf_backbone_needs_no_other_flag():
+    validate_config(_compose("default", ["backbone=hf", "backbone.model=DIR"]))
+
+
+def test_the_planner_group_holds_exactly_the_keys_the_planner_reads():
+    import inspect
+
+    from memctrl.envs.babyai.planner import PlannerBackbone
+
+    cfg = _compose("default")
+    assert set(cfg.backbone) - {"kind"} == set(inspect.signature(PlannerBackbone).parameters)
 
 
 @pytest.mark.parametrize(
@@ -36,33 +65,32 @@ def test_every_recipe_composes_over_the_default(recipe):
     [
         ("stage=pretrain", "stage='pretrain' is not valid; choose one of \\['all', 'expert'"),
         ("backbone.kind=gpt", "backbone.kind='gpt' is not valid; choose one of \\['planner', 'hf'\\]"),
-        (
-            "env.kind=alfred",
-            "env.kind='alfred' is not valid; choose one of \\['babyai_eb', 'eb_alfred', 'eb_habitat'\\]",
-        ),
-        (
-            "expert.labels=mixed",
-            "expert.labels='mixed' is not valid; choose one of \\['paper', 'hindsight'\\]",
-        ),
+        ("env.kind=alfred", "env.kind='alfred' is not valid; choose one of \\['babyai_eb', 'eb_alfred', 'eb_habitat'\\]"),
+        ("expert.labels=[mixed]", "expert.labels\\[...\\]='mixed' is not valid; choose one of \\['paper', 'hindsight'\\]"),
+        ("expert.labels=hindsight", "must be a non-empty list of label rules, e.g. 'expert.labels=\\[hindsight\\]'"),
         ("logger.backend=mlflow", "logger.backend='mlflow' is not valid"),
-        ("eval.methods=[none,rag]", "eval.methods\\[...\\]='rag' is not valid"),
+        ("eval.methods=[none,rag]", "unknown method 'rag'; valid methods: \\['none'"),
+        ("eval.methods=[none,random_rl]", "'random_rl', which copies the keep rate of 'head_rl': add 'head_rl'"),
         ("subsets=[base,visual_appearance]", "subsets\\[...\\]='visual_appearance' is not valid"),
         ("memory.horizon=0", "a horizon must be a positive int or null"),
         ("expert.p_random=1.5", "expert.p_random must lie in \\[0, 1\\]"),
-        ("backbone.kind=hf", "backbone.kind=hf needs backbone.model"),
+        ("backbone=hf", "backbone=hf needs backbone.model"),
         ("eval.episodes=51", "eval.episodes=51: each BabyAI-EB eval split holds 50 episodes; .*\\[1, 50\\]"),
-        ("online.init=warm", "online.init='warm' is not valid; choose one of \\['scratch', 'offline'"),
-        ("online.init=hindsight offline.compare_labels=false", "online.init=hindsight starts from the head"),
-        (
-            "online.group_size=3 env.num_envs=8",
-            "online.group_size=3 must be a positive int dividing env.num_envs=8",
-        ),
+        ("online.init=warm", "online.init='warm' is not valid; choose one of \\['scratch', 'head_paper', 'head_hindsight'\\]"),
+        ("expert.labels=[paper] online.init=head_hindsight eval.methods=[none]", "online.init='head_hindsight' is not valid"),
+        ("expert.labels=[paper]", "'head_hindsight', trained on hindsight labels, which expert.labels=\\['paper'\\] does not"),
+        ("online.group_size=3 env.num_envs=8", "online.group_size=3 must be a positive int dividing env.num_envs=8"),
         ("online.group_size=4 env.num_envs=8", "gives 2 groups of envs, fewer than the 5 subsets"),
         ("online.baseline=loo online.group_size=1", "set online.group_size >= 2"),
         ("eval.split=test", "eval.split='test' is not valid; choose one of \\['eval', 'val'\\]"),
-        ("env.kind=eb_alfred eval.split=val", "eval.split='val' is not valid; choose one of \\['eval'\\]"),
+        ("env=eb_alfred", "backbone=planner reads BabyAI-EB's symbols"),
+        ("env=eb_alfred backbone=hf backbone.model=DIR", "expert=oracle is BabyAI-EB's"),
+        ("env=eb_alfred backbone=hf backbone.model=DIR expert=openai expert.labels=[paper,hindsight]", "expert.labels has hindsight, which needs"),
+        ("+recipes=eb_alfred_qwen2_5_vl_7b eval.split=val", "eval.split='val' is not valid; choose one of \\['eval'\\]"),
+        ("+recipes=eb_alfred_qwen2_5_vl_7b eval.methods=[none,rule]", "method 'rule' reads which objects"),
+        ("expert=hf", "expert=hf needs expert.backbone.model"),
     ],
-)
+)  # fmt: skip
 def test_bad_values_fail_naming_the_valid_choices(override, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ConfigError, match=message):
         validate_config(_compose("default", override.split()))

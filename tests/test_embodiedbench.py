@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
+from memctrl.config import validate_config
 from memctrl.envs import embodiedbench
 from memctrl.envs.embodiedbench import (
     EBAlfredAdapter,
@@ -21,7 +22,6 @@ from memctrl.envs.embodiedbench import (
     make_embodiedbench_env,
 )
 from memctrl.experts.results import EB_RESULT_KEYS, episode_result, summarize_results, write_episode_result
-from memctrl.factories import validate_config
 from tests import fake_embodiedbench as fake
 
 INFO_KEYS = {
@@ -251,18 +251,17 @@ def test_result_files_and_summary_success_rate(eb, tmp_path):
 
 @pytest.mark.parametrize("recipe", RECIPES, ids=[p.stem for p in RECIPES])
 def test_recipe_env_and_expert_blocks_build(eb, recipe, monkeypatch, tmp_path):
-    from memctrl.experts import OpenAIExpert, make_expert
+    from memctrl.experts import OpenAIExpert
+    from memctrl.factories import make_expert
 
     with initialize_config_dir(config_dir=str(recipe.parents[1]), version_base=None):
         cfg = compose(config_name="default", overrides=[f"+recipes={recipe.stem}"])
     assert cfg.backbone.kind == "hf" and cfg.backbone.model and cfg.output_dir == f"outputs/{recipe.stem}"
     validate_config(cfg)
-    env = make_embodiedbench_env(
-        cfg.env.kind, eval_set=cfg.env.eval_set, split=cfg.env.split, resolution=cfg.env.resolution
-    )
+    env = make_embodiedbench_env(cfg.env.kind, eval_set=cfg.subsets[0], split="train", resolution=cfg.env.resolution)
     assert env.reset()["head_rgb"].shape == (cfg.env.resolution, cfg.env.resolution, 3)
     monkeypatch.setenv(cfg.expert.api_key_env, "sk-recipe-test")
-    assert isinstance(make_expert(cfg.expert, output_dir=tmp_path), OpenAIExpert)
+    assert isinstance(make_expert(cfg, tmp_path, seed=0).expert, OpenAIExpert)
 
 
 def test_there_is_a_recipe_per_backbone_and_simulator():

@@ -5,7 +5,10 @@ import json
 import pytest
 import torch
 
-from collectors.expert import ExpertBuffer, FallibleExpert, collect_expert_episodes, label_episode
+from collectors.expert import ExpertBuffer, FallibleExpert, collect_expert_episodes
+from memctrl.checkpoint import CheckpointError
+from memctrl.envs.babyai import BabyAIEBEnv
+from memctrl.labels import check_rule, hindsight_labels, paper_labels
 from tests.fakes import CountingEnv, EchoBackbone
 
 
@@ -15,8 +18,8 @@ def _step(visible, action, valid, progress=False):
 
 def test_paper_labels_positive_when_valid_or_episode_succeeded():
     steps = [_step([], "turn left", True), _step([], "pick up the red ball", False)]
-    assert label_episode(steps, success=False)[0] == [1.0, 0.0]
-    assert label_episode(steps, success=True)[0] == [1.0, 1.0]
+    assert paper_labels(steps, success=False) == [1.0, 0.0]
+    assert paper_labels(steps, success=True) == [1.0, 1.0]
 
 
 def test_hindsight_labels_mark_first_sightings_of_what_is_needed_and_progress():
@@ -27,8 +30,8 @@ def test_hindsight_labels_mark_first_sightings_of_what_is_needed_and_progress():
         _step(["red ball"], "pick up the red ball", True, progress=True),  # finished a subgoal
         _step([], "turn right", True),
     ]
-    _, hindsight = label_episode(
-        steps, success=True, instruction="if you see a purple box, pick up the red ball"
+    hindsight = hindsight_labels(
+        steps, "if you see a purple box, pick up the red ball", action_target=BabyAIEBEnv.action_target
     )
     assert hindsight == [1.0, 0.0, 1.0, 1.0, 0.0]
 
@@ -44,16 +47,26 @@ def test_hindsight_labels_see_only_the_context_the_labels_built_and_keep_unseen_
         _step(["blue key"], "put down the object in hand", True),  # kept: the ball's entry leaves the horizon
         _step(["red ball"], "navigate to the red ball", True),  # so the ball is new to memory again
     ]
-    _, hindsight = label_episode(steps, success=True, instruction="go to the red ball", horizon=2)
+    hindsight = hindsight_labels(steps, "go to the red ball", action_target=BabyAIEBEnv.action_target, horizon=2)
     assert hindsight == [1.0, 1.0, 0.0, 0.0, 1.0, 1.0]
-    _, unlimited = label_episode(steps, success=True, instruction="go to the red ball")
+    unlimited = hindsight_labels(steps, "go to the red ball", action_target=BabyAIEBEnv.action_target)
     assert unlimited == [1.0, 1.0, 0.0, 0.0, 1.0, 0.0]
 
 
+def test_the_hindsight_rule_is_refused_for_an_env_that_cannot_name_targets():
+    class NoTargets:  # as EmbodiedBench's adapters: no action_target, no objects in view
+        pass
+
+    check_rule("paper", NoTargets())
+    with pytest.raises(ValueError, match="hindsight label rule needs the env.*NoTargets does not"):
+        check_rule("hindsight", NoTargets())
+    with pytest.raises(ValueError, match="unknown label rule 'oracle'"):
+        check_rule("oracle", NoTargets())
+
+
 def test_planner_embeddings_are_taken_with_the_context_each_rule_builds():
-    from memctrl.backbones.planner import PlannerBackbone
-    from memctrl.envs import BabyAIEBEnv
-    from memctrl.envs.oracle import OracleExpert
+    from memctrl.envs.babyai.oracle import OracleExpert
+    from memctrl.envs.babyai.planner import PlannerBackbone
 
     env = BabyAIEBEnv("base", render=False)
     backbone = PlannerBackbone()
@@ -160,5 +173,5 @@ def test_single_class_buffer_says_what_to_change(tmp_path):
 
 
 def test_loading_a_missing_buffer_names_the_stage(tmp_path):
-    with pytest.raises(FileNotFoundError, match="stage=expert"):
+    with pytest.raises(CheckpointError, match="stage=expert"):
         ExpertBuffer.load(tmp_path)

@@ -21,7 +21,7 @@ EPISODES = 12  # per subset
 # Long enough stages that a kill lands inside each of them, short enough for CI.
 OVERRIDES = [f"expert.episodes_per_subset={EPISODES}", "checkpoint.expert_chunk=3", "offline.steps=600",
              "checkpoint.offline_every=50", "online.iterations=8", "checkpoint.online_every=1",
-             "eval.methods=[none,complete,head_offline,head_rl,random_rl]", "offline.compare_labels=false", "online.init=offline",
+             "eval.methods=[none,complete,head_paper,head_rl,random_rl]", "expert.labels=[paper]", "online.init=head_paper",
              "logger.backend="]  # fmt: skip
 
 
@@ -56,7 +56,7 @@ def test_sigkill_in_every_stage_then_resume_completes_and_loses_nothing(tmp_path
     assert final.returncode == 0, final.stderr[-3000:]
 
     results = json.loads((out / "results.json").read_text())
-    assert set(results["methods"]) == {"none", "complete", "head_offline", "head_rl", "random_rl"}
+    assert set(results["methods"]) == {"none", "complete", "head_paper", "head_rl", "random_rl"}
     # Every expert episode collected is in the buffer exactly once, each with its steps 0..n-1 once.
     rows = [json.loads(line) for line in (out / "expert" / "texts.jsonl").read_text().splitlines()]
     buffer = ExpertBuffer.load(out / "expert")

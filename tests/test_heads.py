@@ -5,6 +5,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from memctrl.checkpoint import CheckpointError
 from memctrl.heads import MemoryHead, make_memory_actor
 
 
@@ -24,7 +25,7 @@ def test_save_and_load_round_trip(tmp_path):
 
 
 def test_loading_a_directory_without_a_head_names_the_missing_files(tmp_path):
-    with pytest.raises(FileNotFoundError, match="model.safetensors"):
+    with pytest.raises(CheckpointError, match="model.safetensors"):
         MemoryHead.from_pretrained(tmp_path)
 
 

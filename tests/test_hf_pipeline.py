@@ -10,7 +10,8 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from memctrl.backbones.hf import HFBackbone
-from memctrl.envs import SUBSETS, BabyAIEBEnv, MemoryControlEnv
+from memctrl.envs import MemoryControlEnv
+from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
 from memctrl.gates import make_gate
 from memctrl.heads import MemoryHead
 from memctrl.train import train
@@ -55,23 +56,32 @@ def test_batched_and_unbatched_envs_take_the_same_decisions():
     assert play(2)[0] == play(1)[0]
 
 
-def test_toy_recipe_with_the_hf_backbone_runs_every_stage(tmp_path):
+def test_toy_recipe_with_the_hf_backbone_runs_every_stage(tmp_path, monkeypatch):
     model = tiny_model_dir("qwen2_5_vl")
-    overrides = [f"output_dir={tmp_path}", "backbone.kind=hf", f"backbone.model={model}", "backbone.max_new_tokens=24",
-                 "backbone.image_size=56", "env.render=true", "env.resolution=56", "expert.episodes_per_subset=2",
+    # backbone=hf and the model are the only flags an HF run needs: the group sets everything else.
+    overrides = [f"output_dir={tmp_path}", "backbone=hf", f"backbone.model={model}", "backbone.max_new_tokens=24",
+                 "backbone.image_size=56", "env.resolution=56", "expert.episodes_per_subset=2",
                  "online.iterations=1", "online.episodes_per_batch=2", "env.num_envs=2", "eval.episodes=1",
-                 "eval.num_envs=1", "eval.methods=[none,complete,simple,head_offline,head_rl,random_rl,novelty]",
-                 "offline.compare_labels=false", "online.init=offline", "logger.backend="]  # fmt: skip
+                 "eval.num_envs=1", "eval.methods=[none,complete,simple,head_paper,head_rl,random_rl,novelty]",
+                 "expert.labels=[paper]", "online.init=head_paper", "logger.backend="]  # fmt: skip
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
         cfg = compose(config_name="toy", overrides=overrides)
+    frozen = {k: v.clone() for k, v in HFBackbone(str(model)).model.state_dict().items()}
+    built = []
+    real_init = HFBackbone.__init__
+
+    def recording_init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        built.append(self)
+
+    monkeypatch.setattr(HFBackbone, "__init__", recording_init)
     results = train(cfg)
-    assert json.loads((tmp_path / "state.json").read_text())["done"] == [
-        "expert",
-        "offline",
-        "online",
-        "eval",
-    ]
-    assert set(results["methods"]) == {"none", "complete", "simple", "head_offline", "head_rl", "random_rl",
+    assert list(json.loads((tmp_path / "state.json").read_text())["stages"]) == ["expert", "offline", "online", "eval"]
+    assert set(results["methods"]) == {"none", "complete", "simple", "head_paper", "head_rl", "random_rl",
                                        "novelty"}  # fmt: skip
+    # The frozen agent left training exactly as it came: no weight of it moved.
+    (backbone,) = built
+    after = backbone.model.state_dict()
+    assert all(torch.equal(after[k], v) for k, v in frozen.items())
     width = HFBackbone(str(model)).embedding_dim
-    assert MemoryHead.from_pretrained(tmp_path / "heads" / "rl").embedding_dim == width
+    assert MemoryHead.from_pretrained(tmp_path / "heads" / "head_rl").embedding_dim == width

@@ -35,5 +35,5 @@ def test_empty_backend_turns_logging_off(tmp_path):
 def test_missing_optional_backend_names_the_extra(tmp_path, monkeypatch):
     for module in ("tensorboard", "torch.utils.tensorboard"):  # as on a machine without the extra
         monkeypatch.setitem(sys.modules, module, None)
-    with pytest.raises(ImportError, match=r"pip install -e '\.\[tensorboard\]'"):
+    with pytest.raises(ImportError, match=r"pip install 'memctrl\[tensorboard\]'"):
         make_logger(_cfg("logger.backend=tensorboard"), tmp_path)

@@ -74,13 +74,13 @@ def test_paired_comparisons_match_each_head_to_its_own_random_gate():
         "complete": method(1, 0),
         "head_rl": method(1, 1),
         "random_rl": method(0, 1),
-        "head_offline": method(1, 0),
-        "random_offline": method(1, 0),
+        "head_paper": method(1, 0),
+        "random_paper": method(1, 0),
         "novelty": {"success": {}},  # evaluated before outcomes were recorded: skipped
     }
     paired = paired_comparisons(methods)
-    assert set(paired) == {"head_rl", "head_offline"}
+    assert set(paired) == {"head_rl", "head_paper"}
     assert set(paired["head_rl"]) == {"none", "complete", "random"}
     assert paired["head_rl"]["none"]["diff"] == 1.0
-    assert paired["head_rl"]["random"]["diff"] == 0.5  # against random_rl, not random_offline
-    assert paired["head_offline"]["random"]["diff"] == 0.0
+    assert paired["head_rl"]["random"]["diff"] == 0.5  # against random_rl, not random_paper
+    assert paired["head_paper"]["random"]["diff"] == 0.0

@@ -9,9 +9,9 @@ import torch
 
 from memctrl.backbones import decode_plan
 from memctrl.backbones.base import Backbone
-from memctrl.backbones.encoder import N_FEATURES, ObservationEncoder
-from memctrl.backbones.planner import PlannerBackbone
-from memctrl.envs import BabyAIEBEnv
+from memctrl.envs.babyai import BabyAIEBEnv
+from memctrl.envs.babyai.encoder import N_FEATURES, ObservationEncoder
+from memctrl.envs.babyai.planner import PlannerBackbone
 
 
 @pytest.fixture
@@ -84,7 +84,7 @@ def test_reseed_replays_the_same_imperfections(env):
 
 
 def test_encoder_reads_the_context_like_a_prompt_final_hidden_state(env):
-    from memctrl.backbones.encoder import N_ACTION_FEATURES, N_CONTEXT_FEATURES
+    from memctrl.envs.babyai.encoder import N_ACTION_FEATURES, N_CONTEXT_FEATURES
     from memctrl.memory import MemoryEntry
 
     enc = ObservationEncoder()
@@ -112,7 +112,7 @@ def test_encoder_reads_the_context_like_a_prompt_final_hidden_state(env):
 
 
 def test_encoder_reads_the_proposed_action(env):
-    from memctrl.backbones.encoder import N_ACTION_FEATURES, SKILL_KINDS, parse_skill
+    from memctrl.envs.babyai.encoder import N_ACTION_FEATURES, SKILL_KINDS, parse_skill
     from memctrl.memory import MemoryEntry
 
     enc = ObservationEncoder()
@@ -148,6 +148,6 @@ def test_encoder_reads_the_proposed_action(env):
 
 
 def _pairs(names):
-    from memctrl.backbones.encoder import COLORS, TYPES
+    from memctrl.envs.babyai.encoder import COLORS, TYPES
 
     return {n for n in names if n.split()[0] in COLORS and n.split()[1] in TYPES}

@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from memctrl.backbones.planner_policy import ContextPlanner, PlannerConfig
-from memctrl.envs import SUBSETS, BabyAIEBEnv
+from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
+from memctrl.envs.babyai.planner_policy import ContextPlanner, PlannerConfig
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
 
 PERFECT = PlannerConfig(p_random_action=0.0, p_hallucinate=0.0)

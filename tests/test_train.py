@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -14,12 +15,15 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from memctrl.checkpoint import CheckpointError
+from memctrl.errors import ConfigError
+from memctrl.evaluate import evaluate
 from memctrl.heads import MemoryHead
 from memctrl.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
-METHODS = {"none", "complete", "simple", "head_offline", "head_rl", "random_offline", "random_rl", "novelty",
+METHODS = {"none", "complete", "simple", "head_paper", "head_rl", "random_paper", "random_rl", "novelty",
            "head_hindsight", "random_hindsight"}  # fmt: skip
+ONE_HEAD = ("expert.labels=[paper]", "online.init=head_paper")  # a run with head_paper as its only offline head
 
 
 def toy(tmp_path: Path, *overrides: str):
@@ -54,9 +58,9 @@ def test_toy_run_writes_every_method_in_the_results_schema(toy_run):
     assert on_disk["config"]["output_dir"] == str(out)
     assert "| head_rl |" in (out / "results.md").read_text()
     # Each head against each baseline on the same episodes, in results.json and results.md.
-    assert set(on_disk["paired"]) == {"head_offline", "head_rl", "head_hindsight"}
+    assert set(on_disk["paired"]) == {"head_paper", "head_rl", "head_hindsight"}
     for head, comparisons in on_disk["paired"].items():
-        assert set(comparisons) == {"none", "complete", "novelty", "random"}
+        assert set(comparisons) == {"none", "complete", "novelty", "random"}  # the rivals that were evaluated
         rival = "random_" + head.removeprefix("head_")
         expected = on_disk["methods"][head]["success"]["avg"] - on_disk["methods"][rival]["success"]["avg"]
         assert comparisons["random"]["diff"] == pytest.approx(expected)
@@ -66,40 +70,58 @@ def test_toy_run_writes_every_method_in_the_results_schema(toy_run):
 
 def test_toy_run_leaves_heads_buffer_logs_and_state(toy_run):
     out, _ = toy_run
-    for name in ("offline", "offline_hindsight", "rl"):
+    for name in ("head_paper", "head_hindsight", "head_rl"):
         MemoryHead.from_pretrained(out / "heads" / name)
     assert (out / "expert" / "buffer" / "storage_metadata.json").is_file()
     # The memmap files hold the samples collected, not a fixed capacity (which would cost ~0.5 GB a run).
     samples = json.loads((out / "expert" / "stats.json").read_text())["samples"]
     meta = json.loads((out / "expert" / "buffer" / "meta.json").read_text())
     assert meta["embedding_paper"]["shape"] == [samples, 336]
-    assert json.loads((out / "state.json").read_text())["done"] == ["expert", "offline", "online", "eval"]
+    state = json.loads((out / "state.json").read_text())
+    assert list(state["stages"]) == ["expert", "offline", "online", "eval"] and state["running"] is None
+    assert state["stages"]["online"]["config"]["online.lr"] == 1e-4  # each stage records the keys it ran with
+    assert set(state["stages"]["online"]["inputs"]) == {"heads/head_hindsight"}  # and the hashes of what it read
     scalars = out / "logs" / "memctrl" / "scalars"
-    assert (scalars / "train" / "offline_loss.csv").is_file() or any(scalars.rglob("*offline_loss*"))
+    assert any(scalars.rglob("*head_paper_loss*"))
 
 
 def test_rerun_on_a_finished_dir_redoes_nothing_but_eval(toy_run):
     out, _ = toy_run
-    head = out / "heads" / "rl" / "model.safetensors"
+    head = out / "heads" / "head_rl" / "model.safetensors"
     before = head.stat().st_mtime_ns
     again = train(toy(out))
     assert head.stat().st_mtime_ns == before
     assert again["methods"] == json.loads((out / "results.json").read_text())["methods"]
 
 
-def test_cached_summary_without_outcomes_is_named_and_left_out_of_the_paired_table(toy_run, tmp_path, caplog):
-    out, _ = toy_run
+def test_a_cached_evaluation_is_reused_only_under_its_own_key(toy_run, tmp_path):
+    out, results = toy_run
     run = tmp_path / "run"
     shutil.copytree(out, run)
-    cached = run / "eval" / "h8" / "head_rl.json"
-    summary = json.loads(cached.read_text())
-    del summary["outcomes"]  # as written before outcomes were recorded
-    cached.write_text(json.dumps(summary))
-    with caplog.at_level("WARNING", logger="memctrl.train"):
-        again = train(toy(run))
-    assert str(cached) in caplog.text and "delete the file" in caplog.text
-    assert "head_rl" not in again["paired"] and "head_offline" in again["paired"]
-    assert again["methods"]["head_rl"]["success"] == summary["success"]  # read back, not rerun
+    cached = run / "eval" / "h8" / "complete.json"
+    entry = json.loads(cached.read_text())
+    assert entry["summary"] == results["methods"]["complete"]
+    # The same settings read the cache back; p_distract=0 changes the agent, so complete memory is played again.
+    same = evaluate(toy(run, "eval.methods=[complete]"))
+    assert same["methods"]["complete"] == results["methods"]["complete"]
+    changed = evaluate(toy(run, "eval.methods=[complete]", "backbone.p_distract=0"))
+    assert changed["methods"]["complete"]["success"]["avg"] != results["methods"]["complete"]["success"]["avg"]
+    assert json.loads(cached.read_text())["key"] != entry["key"]
+    # A retrained head is a new head file: its cached result and its random control's are not reused.
+    head = run / "heads" / "head_rl"
+    MemoryHead(336, hidden_dim=32).save_pretrained(head)
+    retrained = evaluate(toy(run, "eval.methods=[head_rl,random_rl]"))
+    assert retrained["methods"]["head_rl"]["kept_fraction"] != results["methods"]["head_rl"]["kept_fraction"]
+
+
+def test_cached_result_from_before_keys_is_evaluated_again(toy_run, tmp_path):
+    out, results = toy_run
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    cached = run / "eval" / "h8" / "none.json"
+    cached.write_text(json.dumps({"success": {"avg": 0.99}}))  # an unkeyed summary, as older runs wrote
+    again = evaluate(toy(run, "eval.methods=[none]"))
+    assert again["methods"]["none"] == results["methods"]["none"]
 
 
 def test_same_seed_same_results(toy_run, tmp_path):
@@ -110,9 +132,11 @@ def test_same_seed_same_results(toy_run, tmp_path):
 def test_corrupt_checkpoint_names_the_file_and_touches_nothing(tmp_path):
     train(toy(tmp_path, "stage=expert"))
     train(toy(tmp_path, "stage=offline", "checkpoint.offline_every=10"))
-    ckpt = tmp_path / "checkpoints" / "offline_paper.pt"
+    ckpt = tmp_path / "checkpoints" / "head_paper.pt"
     ckpt.write_bytes(ckpt.read_bytes()[: len(ckpt.read_bytes()) // 2])  # truncate
-    (tmp_path / "state.json").write_text(json.dumps({"done": ["expert"], "running": None}))
+    state = json.loads((tmp_path / "state.json").read_text())
+    del state["stages"]["offline"]  # as if killed during the offline stage, after a checkpoint
+    (tmp_path / "state.json").write_text(json.dumps(state))
     bookkeeping = {
         "config.yaml",
         "state.json",
@@ -123,13 +147,13 @@ def test_corrupt_checkpoint_names_the_file_and_touches_nothing(tmp_path):
 
     before = contents()
     with pytest.raises(
-        CheckpointError, match=r"offline_paper\.pt is corrupt or truncated.*restart_stage=offline"
+        CheckpointError, match=r"head_paper\.pt is corrupt or truncated.*restart_stage=offline"
     ):
         train(toy(tmp_path, "stage=offline"))
     assert contents() == before
-    assert json.loads((tmp_path / "state.json").read_text())["done"] == ["expert"]
+    assert list(json.loads((tmp_path / "state.json").read_text())["stages"]) == ["expert"]
     train(toy(tmp_path, "stage=offline", "restart_stage=offline"))  # the offered way out works
-    MemoryHead.from_pretrained(tmp_path / "heads" / "offline")
+    MemoryHead.from_pretrained(tmp_path / "heads" / "head_paper")
 
 
 def test_non_finite_loss_stops_with_the_step_and_keeps_the_checkpoint(tmp_path, monkeypatch):
@@ -146,35 +170,80 @@ def test_non_finite_loss_stops_with_the_step_and_keeps_the_checkpoint(tmp_path, 
 
     monkeypatch.setattr(losses.bce, "binary_cross_entropy_with_logits", poisoned)
     with pytest.raises(
-        FloatingPointError, match=r"stage offline/paper at step 12; the last good checkpoint is"
+        FloatingPointError, match=r"stage offline/head_paper at step 12; the last good checkpoint is"
     ):
         train(toy(tmp_path, "stage=offline", "checkpoint.offline_every=5"))
-    state = torch.load(tmp_path / "checkpoints" / "offline_paper.pt", weights_only=True)
+    state = torch.load(tmp_path / "checkpoints" / "head_paper.pt", weights_only=True)
     assert state["step"] == 10 and all(torch.isfinite(v).all() for v in state["head"].values())
 
 
 def test_python_m_memctrl_train_runs_as_a_subprocess(tmp_path):
     cmd = [sys.executable, "-m", "memctrl.train", "--config-name", "toy", f"output_dir={tmp_path}",
-           "eval.methods=[none,complete,head_offline]", "offline.compare_labels=false", "online.init=offline", "logger.backend="]  # fmt: skip
+           "eval.methods=[none,complete,head_paper]", *ONE_HEAD, "logger.backend="]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert set(json.loads((tmp_path / "results.json").read_text())["methods"]) == {
-        "none",
-        "complete",
-        "head_offline",
-    }
+    assert set(json.loads((tmp_path / "results.json").read_text())["methods"]) == {"none", "complete", "head_paper"}
+    assert "Initialized LazyMemmapStorage" not in proc.stdout + proc.stderr  # torchrl's INFO lines are quiet
+
+
+def test_hindsight_labels_alone_train_and_evaluate_their_head(tmp_path):
+    results = train(toy(tmp_path, "expert.labels=[hindsight]", "online.init=head_hindsight",
+                        "eval.methods=[none,complete,head_hindsight,random_hindsight,head_rl]"))  # fmt: skip
+    assert set(results["methods"]) == {"none", "complete", "head_hindsight", "random_hindsight", "head_rl"}
+    assert sorted(p.name for p in (tmp_path / "heads").iterdir()) == ["head_hindsight", "head_rl"]
+
+
+def test_a_head_that_expert_labels_do_not_train_fails_at_start_up(tmp_path):
+    with pytest.raises(ConfigError, match=r"'head_paper'.*expert.labels=\['hindsight'\] does not train"):
+        train(toy(tmp_path / "run", "expert.labels=[hindsight]", "online.init=head_hindsight"))
+    assert not (tmp_path / "run").exists()
+
+
+def test_training_moves_every_head_parameter_and_no_backbone_weight(tmp_path, monkeypatch):
+    from memctrl.envs.babyai.planner import PlannerBackbone
+
+    starts, backbones = [], []
+    real_init, real_backbone = MemoryHead.__init__, PlannerBackbone.__init__
+
+    def recording_init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        starts.append({k: v.clone() for k, v in self.state_dict().items()})
+
+    def recording_backbone(self, *args, **kwargs):
+        real_backbone(self, *args, **kwargs)
+        backbones.append((self, self.encoder._rotation.copy()))  # the encoder's only weights, (D, D)
+
+    monkeypatch.setattr(MemoryHead, "__init__", recording_init)
+    monkeypatch.setattr(PlannerBackbone, "__init__", recording_backbone)
+    train(toy(tmp_path, "online.init=scratch", "eval.methods=[none]"))
+    created = list(starts)  # loading a head below builds one too
+    assert len(created) == 3  # head_paper, head_hindsight, head_rl (from scratch)
+    for name, start in zip(("head_paper", "head_hindsight", "head_rl"), created, strict=True):
+        trained = MemoryHead.from_pretrained(tmp_path / "heads" / name).state_dict()
+        for key, value in start.items():
+            assert not torch.equal(trained[key], value), f"{name}.{key} did not move"
+    ((backbone, rotation),) = backbones
+    assert (backbone.encoder._rotation == rotation).all()
 
 
 def test_bad_config_fails_at_start_up_before_writing_anything(tmp_path):
-    with pytest.raises(ValueError, match="backbone.kind='llama' is not valid"):
+    with pytest.raises(ConfigError, match="backbone.kind='llama' is not valid"):
         train(toy(tmp_path / "run", "backbone.kind=llama"))
     assert not (tmp_path / "run").exists()
+
+
+def test_a_config_error_prints_one_line_and_no_traceback(tmp_path):
+    cmd = [sys.executable, "-m", "memctrl.train", "--config-name", "toy", f"output_dir={tmp_path}", "online.baseline=foo"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env={**os.environ, "HYDRA_FULL_ERROR": "0"})
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("error: online.baseline='foo' is not valid")
+    assert "Traceback" not in proc.stderr
 
 
 def test_python_m_memctrl_evaluate_reports_beside_the_run(toy_run):
     out, results = toy_run
     cmd = [sys.executable, "-m", "memctrl.evaluate", "--config-name", "toy", f"output_dir={out}",
-           "eval.methods=[none,head_rl]", "offline.compare_labels=false", "online.init=offline"]  # fmt: skip
+           "eval.methods=[none,head_rl]"]  # fmt: skip
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     report = json.loads((out / "evaluate" / "results.json").read_text())
@@ -223,13 +292,13 @@ def test_restart_stage_expert_redoes_the_buffer_but_keeps_the_api_cache(tmp_path
 def test_rl_from_the_hindsight_head_with_a_critic_resumes_both(tmp_path):
     from memctrl.heads import MemoryHead
 
-    overrides = ("stage=all", "online.init=hindsight", "online.baseline=value", "checkpoint.online_every=1",
+    overrides = ("stage=all", "online.init=head_hindsight", "online.baseline=value", "checkpoint.online_every=1",
                  "eval.methods=[none]")  # fmt: skip
     train(toy(tmp_path, *overrides, "online.iterations=1"))
-    state = torch.load(tmp_path / "checkpoints" / "online.pt", weights_only=True)
+    state = torch.load(tmp_path / "checkpoints" / "head_rl.pt", weights_only=True)
     assert "critic" in state and state["step"] == 1
-    start = MemoryHead.from_pretrained(tmp_path / "heads" / "offline_hindsight")
-    after_one = MemoryHead.from_pretrained(tmp_path / "heads" / "rl")
+    start = MemoryHead.from_pretrained(tmp_path / "heads" / "head_hindsight")
+    after_one = MemoryHead.from_pretrained(tmp_path / "heads" / "head_rl")
     # μ_RL started from the hindsight head: one Adam step moves it only a little away.
     drift = max(
         (a - b).abs().max().item() for a, b in zip(start.parameters(), after_one.parameters(), strict=True)
@@ -238,18 +307,14 @@ def test_rl_from_the_hindsight_head_with_a_critic_resumes_both(tmp_path):
     # A longer run on the same directory resumes the online stage from its checkpoint (which holds the critic).
     (tmp_path / "state.json").unlink()  # forget that the stages finished; the checkpoints stay
     train(toy(tmp_path, *overrides, "online.iterations=2"))
-    assert torch.load(tmp_path / "checkpoints" / "online.pt", weights_only=True)["step"] == 2
+    assert torch.load(tmp_path / "checkpoints" / "head_rl.pt", weights_only=True)["step"] == 2
 
 
-def test_online_stage_with_the_leave_one_out_baseline(toy_run, tmp_path):
-    out, _ = toy_run
-    run = tmp_path / "loo"
-    shutil.copytree(out, run)  # the toy run's expert and offline stages, then a fresh online stage
-    cfg = toy(run, "stage=online", "restart_stage=online", "online.baseline=loo", "online.group_size=2",
-              "subsets=[base,spatial]", "online.init=scratch")  # fmt: skip
-    (run / "heads" / "rl" / "model.safetensors").unlink()
-    train(cfg)  # through train.py's env (grouped) and loss (loo)
-    MemoryHead.from_pretrained(run / "heads" / "rl")
-    rows = (run / "logs" / "memctrl" / "scalars" / "train" / "rl_grad_norm.csv").read_text().splitlines()
-    norms = [float(row.split(",")[1]) for row in rows[-cfg.online.iterations :]]  # this run's rows
-    assert len(rows) >= 2 * cfg.online.iterations and all(n > 0 and math.isfinite(n) for n in norms)
+def test_online_stage_with_the_leave_one_out_baseline(tmp_path):
+    cfg = toy(tmp_path, "stage=online", "online.baseline=loo", "online.group_size=2", "subsets=[base,spatial]",
+              "online.init=scratch")  # fmt: skip
+    train(cfg)  # through train.py's env (grouped) and loss (loo); from scratch it needs no earlier stage
+    MemoryHead.from_pretrained(tmp_path / "heads" / "head_rl")
+    rows = (tmp_path / "logs" / "memctrl" / "scalars" / "train" / "rl_grad_norm.csv").read_text().splitlines()
+    norms = [float(row.split(",")[1]) for row in rows]
+    assert len(rows) == cfg.online.iterations and all(n > 0 and math.isfinite(n) for n in norms)

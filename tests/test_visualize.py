@@ -16,7 +16,8 @@ from omegaconf import OmegaConf
 from PIL import Image
 from torchrl.record.loggers import get_logger
 
-from memctrl.envs.factory import make_embodied_env
+from memctrl.checkpoint import CheckpointError
+from memctrl.factories import make_embodied_env
 from memctrl.heads import MemoryHead
 from memctrl.visualize import (
     CURVES_SIZE,
@@ -53,7 +54,7 @@ def _make_run(output_dir: Path, *, results: dict | None = None) -> None:
     with torch.no_grad():  # logit +10 whatever the embedding: b = 1 at every step
         head.net[-1].weight.zero_()
         head.net[-1].bias.fill_(10.0)
-    head.save_pretrained(output_dir / "heads" / "rl")
+    head.save_pretrained(output_dir / "heads" / "head_rl")
     if results is not None:
         (output_dir / "results.json").write_text(json.dumps(results))
 
@@ -142,7 +143,7 @@ def test_filmstrip_of_the_no_memory_gate_is_all_grey(tmp_path):
 def test_filmstrip_of_the_head_keeps_colour_where_it_keeps(tmp_path):
     _make_run(tmp_path)  # head_rl keeps every step
     cfg = _compose(tmp_path)  # the viz defaults (head_rl, episode 0), whether or not the YAML has a viz block
-    subset = OmegaConf.select(cfg, "viz.subset", default=cfg.env.eval_set)
+    subset = cfg.viz.subset
     written = visualize(cfg)
     assert written["filmstrip"].name == f"filmstrip_head_rl_{subset}_0.png"
     episode = play_episode(cfg, "head_rl", subset, 0)
@@ -155,7 +156,7 @@ def test_filmstrip_of_the_head_keeps_colour_where_it_keeps(tmp_path):
 
 def test_filmstrip_of_a_mixed_gate_greys_each_discarded_frame(tmp_path):
     cfg = _compose(tmp_path)
-    episode = play_episode(cfg, "random_offline", SUBSET, EPISODE)  # no results.json: keeps with p = 0.5
+    episode = play_episode(cfg, "random_paper", SUBSET, EPISODE)  # no results.json: keeps with p = 0.5
     kept = [frame.kept for frame in episode.frames]
     assert any(kept) and not all(kept)
     layout = FilmstripLayout(len(kept))
@@ -168,7 +169,7 @@ def test_filmstrip_of_a_mixed_gate_greys_each_discarded_frame(tmp_path):
 def test_episode_replay_records_the_requested_episode_and_the_env_feedback(tmp_path):
     cfg = _compose(tmp_path)
     episode = play_episode(cfg, "complete", "base", 3)
-    env = make_embodied_env(cfg.env, eval_set="base", split="eval")
+    env = make_embodied_env(cfg.env, eval_set="base", split="eval", render=True)
     env.reset(episode_index=3)
     assert episode.instruction == env.episode_language_instruction
     assert episode.frames[0].rgb.shape == (cfg.env.resolution, cfg.env.resolution, 3)
@@ -190,11 +191,11 @@ def test_random_gate_keeps_at_the_heads_kept_fraction_from_results(tmp_path, kep
         (["++viz.gate=oracle"], "choose one of .*'head_rl'"),
         (["++viz.gate=none", "++viz.subset=kitchen"], "choose one of .*'long_horizon'"),
         (["++viz.gate=none", "++viz.episode=50"], r"valid 0\.\.49"),
-        (["++viz.gate=head_offline"], "missing"),  # no heads/offline in this run
+        (["++viz.gate=head_paper"], "missing"),  # no heads/head_paper in this run
     ],
 )
 def test_bad_viz_options_name_what_is_valid(tmp_path, overrides, message):
-    with pytest.raises((ValueError, FileNotFoundError), match=message):
+    with pytest.raises((ValueError, CheckpointError), match=message):
         visualize(_compose(tmp_path, *overrides))
 
 

@@ -17,39 +17,25 @@
 # - expert: GPT-4o at about 4-6 k input tokens (image 255 tokens) and 300-600 output tokens per call, about
 #   US$0.017 per call at 2025 prices; EmbodiedBench-style open-loop plans need about 3-8 calls per episode, so
 #   collecting 50 episodes x 5 subsets takes about 750-2000 calls.
-# - online RL (default.yaml: 40 iterations x 32 episodes = 1280 episodes at 4-10 min each) is about 85-210
+# - online RL (this recipe: 40 iterations x 32 episodes = 1280 episodes at 4-10 min each) is about 85-210
 #   GPU-hours per head: lower online.iterations / online.episodes_per_batch to fit a budget.
 defaults:
-  - gemma3_12b                      # the backbone: block (configs/recipes/gemma3_12b.yaml)
-  - _self_
+  - override /backbone: gemma3_12b          # configs/backbone/gemma3_12b.yaml
+  - override /env: eb_habitat
+  - override /expert: openai          # GPT-4o (configs/expert/openai.yaml)
 
 output_dir: outputs/eb_habitat_gemma3_12b
 
-env:
-  kind: eb_habitat
-  eval_set: base                      # default subset; `subsets` (default.yaml) lists the paper's five
-  split: train                        # EmbodiedBench has no training split: train and eval play the same episodes
-  resolution: 500                     # px, head_rgb side (EmbodiedBench's v0 default)
-  render: true                        # (BabyAI-EB only) EmbodiedBench always renders
-  memory_rule: false                  # EmbodiedBench has no memory rule
-  num_envs: 1                         # simulators per process: one habitat-sim instance (EmbodiedBench runs one)
-
-# A local expert instead of GPT-4o: expert.kind=hf with an expert.backbone block shaped like a backbone recipe
-# (e.g. model: Qwen/Qwen2.5-VL-72B-Instruct, about 145 GB in bf16), see memctrl/experts/hf.py.
 expert:
-  kind: openai
-  base_url: https://api.openai.com/v1
-  model: gpt-4o-2024-08-06            # GPT-4o, pinned: 59.0% EB-Habitat success in EmbodiedBench
-  api_key_env: OPENAI_API_KEY         # name of the environment variable holding the key (never the key)
-  max_requests: 3000                  # HTTP requests per run, retries included (~US$50 at most)
-  timeout_s: 120                      # s per request
-  max_retries: 5                      # retries after 429 / 5xx / timeout
-  retry_base_delay_s: 2.0             # s, doubles per retry
-  cache_dir: null                     # null = <output_dir>/expert/cache; reruns of cached calls cost nothing
+  max_requests: 3000                  # requests per run, retries included
   episodes_per_subset: 50             # every episode of an EmbodiedBench subset
-  p_random: 0.0                       # no injected random skills: GPT-4o fails on its own (and its history
-                                      # would not show a replaced action)
+
+online:
+  iterations: 40                      # collector batches
+  episodes_per_batch: 32              # complete episodes per batch
+  init: scratch                       # from scratch, as in the paper (hindsight labels need BabyAI-EB)
 
 eval:
+  methods: [none, complete, simple, head_paper, head_rl, random_paper, random_rl, novelty]
   episodes: 50                        # an EmbodiedBench subset
   num_envs: 1                         # one simulator

@@ -1,33 +1,10 @@
-"""Frozen agents ("backbones"): ``planner`` (the CPU stand-in) and ``hf`` (any Hugging Face MLLM)."""
+"""Frozen agents ("backbones"): the ``Backbone`` protocol, ``hf`` (any Hugging Face MLLM), its prompts and the
+decoder by action name. The CPU stand-in (the planner) is BabyAI-EB's and lives in ``memctrl.envs.babyai``;
+``memctrl.factories.make_backbone`` builds either."""
 
 from __future__ import annotations
-
-from typing import Any
 
 from memctrl.backbones.base import Backbone
 from memctrl.backbones.decoding import decode_plan
 
-BACKBONE_KINDS = ("planner", "hf")
-
-
-def make_backbone(cfg: Any) -> Backbone:
-    """Build the frozen agent named by ``cfg.kind`` (one explicit branch per kind)."""
-    if cfg.kind == "planner":
-        from memctrl.backbones.planner import PlannerBackbone
-
-        return PlannerBackbone(
-            embedding_dim=cfg.embedding_dim,
-            p_random_action=cfg.p_random_action,
-            p_hallucinate=cfg.p_hallucinate,
-            p_distract=cfg.p_distract,
-            embed_action=cfg.embed_action,
-            seed=cfg.seed,
-        )
-    if cfg.kind == "hf":
-        from memctrl.backbones.hf import HFBackbone
-
-        return HFBackbone.from_config(cfg)
-    raise ValueError(f"backbone.kind={cfg.kind!r} is not one of {BACKBONE_KINDS}")
-
-
-__all__ = ["BACKBONE_KINDS", "Backbone", "decode_plan", "make_backbone"]
+__all__ = ["Backbone", "decode_plan"]

@@ -57,6 +57,8 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from memctrl.errors import MemCtrlError
+
 EB_KINDS = ("eb_alfred", "eb_habitat")
 SPLITS = ("train", "eval")
 # MemCtrl's subset names; ALFRED spells the spatial subset "spatial", Habitat "spatial_relationship".
@@ -72,7 +74,7 @@ EB_INSTALL_STEP = (
 )
 
 
-class EmbodiedBenchSetupError(RuntimeError):
+class EmbodiedBenchSetupError(MemCtrlError, RuntimeError):
     """EmbodiedBench, its simulator, its display or its data is missing; the message names the setup step."""
 
 

@@ -13,15 +13,15 @@ b ∈ {0, 1}. Inside ``_step``, for every sub-episode:
 Then one batched ``act_and_embed`` over the still-running sub-episodes gives the next observations' responses and
 embeddings, so a real MLLM runs one prefill per env step for both a and μ's input. Two more observation keys let
 the baselines be plain policies: ``max_similarity`` (cosine similarity of the embedding to the closest kept
-entry, for the novelty gate) and ``agent_keep`` (the agent's own yes/no, for μ_Simple; computed only when
-``ask_agent_keep``). The final observation of an episode carries a zero embedding: nothing reads it (returns are
+entry, for the novelty gate), ``agent_keep`` (the agent's own yes/no, for μ_Simple; computed only when
+``ask_agent_keep``), ``rule_keep`` (``memctrl.gates.keep_rule`` on what the agent can know) and ``first_step``. The final observation of an episode carries a zero embedding: nothing reads it (returns are
 Monte-Carlo over complete episodes).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -32,6 +32,7 @@ from torchrl.envs import EnvBase
 
 from memctrl.backbones.base import Backbone
 from memctrl.backbones.decoding import decode_plan
+from memctrl.gates import keep_rule
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
 
 EMPTY_PLAN = ""  # handed to the embodied env when no valid action could be decoded: an invalid action
@@ -70,7 +71,7 @@ class MemoryControlEnv(EnvBase):
             the same sequence of episodes: the j-th episode of each member of a block is the same one. With
             ``group_size > 1`` every observation carries ``episode_group``, an id shared by exactly those
             rollouts of one episode, so a loss can compare them (``MemoryReinforceLoss(baseline="loo")``). The
-            members of a block must be envs of the same subset (``from_config`` arranges it).
+            members of a block must be envs of the same subset (``memctrl.factories.make_memory_env`` arranges it).
         memory_rule: tell the embodied env what the context holds (BabyAI-EB's rule that one can only navigate
             to what one has seen); ``False`` hands it nothing and the rule is off.
         ask_agent_keep: compute ``agent_keep`` (one extra agent call per step; only μ_Simple needs it).
@@ -81,8 +82,8 @@ class MemoryControlEnv(EnvBase):
         seed: seeds the random episode order.
 
     Examples:
-        >>> from memctrl.envs import BabyAIEBEnv
-        >>> from memctrl.backbones.planner import PlannerBackbone
+        >>> from memctrl.envs.babyai import BabyAIEBEnv
+        >>> from memctrl.envs.babyai.planner import PlannerBackbone
         >>> env = MemoryControlEnv([BabyAIEBEnv(render=False) for _ in range(2)], PlannerBackbone(), horizon=4)
         >>> env.rollout(3)["embedding"].shape
         torch.Size([2, 3, 336])
@@ -138,6 +139,8 @@ class MemoryControlEnv(EnvBase):
         self._kept_units = [torch.zeros(0, dim) for _ in envs]
         self._unit = [torch.zeros(dim) for _ in envs]  # the current embedding, unit norm
         self._agent_keep = [0.0] * batch
+        self._rule_keep = [0.0] * batch
+        self._first_step = [1.0] * batch
         self._episode_index = [0] * batch
         self._episode_group = [0] * batch
         self._task_success = [0.0] * batch
@@ -152,6 +155,8 @@ class MemoryControlEnv(EnvBase):
             embedding=Unbounded((batch, dim)),
             max_similarity=Unbounded((batch, 1)),
             agent_keep=Unbounded((batch, 1)),
+            rule_keep=Unbounded((batch, 1)),
+            first_step=Unbounded((batch, 1)),
             episode_index=Unbounded((batch, 1), dtype=torch.int64),
             task_success=Unbounded((batch, 1)),
             action_valid=Unbounded((batch, 1)),
@@ -163,54 +168,6 @@ class MemoryControlEnv(EnvBase):
             self.observation_spec["episode_group"] = Unbounded((batch, 1), dtype=torch.int64)
         self.action_spec = Binary(n=1, shape=(batch, 1), dtype=torch.float32)
         self.reward_spec = Unbounded((batch, 1))
-
-    @classmethod
-    def from_config(
-        cls,
-        cfg: Any,
-        *,
-        backbone: Backbone | None = None,
-        eval_set: str | Sequence[str] | None = None,
-        split: str | None = None,
-        episodes: Literal["sequential", "random"] | None = None,
-        group_size: int = 1,
-        ask_agent_keep: bool = False,
-        text_observation: bool = True,
-        num_envs: int | None = None,
-        seed: int | None = None,
-        make_env: Callable[..., Any] | None = None,
-    ) -> MemoryControlEnv:
-        """Build from a composed config (``cfg.env``, ``cfg.backbone``, ``cfg.memory``, ``cfg.reward``).
-
-        Keyword arguments override the config: the subset (a list spreads the sub-episodes over several
-        subsets, round-robin by block of ``group_size``), the split, the episode order, the batch size and the
-        episode-order seed.
-        """
-        from memctrl.backbones import make_backbone
-        from memctrl.envs.factory import make_embodied_env
-
-        make_env = make_env or make_embodied_env
-        split = split or cfg.env.split
-        eval_sets = [eval_set or cfg.env.eval_set] if isinstance(eval_set, str | None) else list(eval_set)
-        num_envs = num_envs or cfg.env.num_envs
-        envs = [
-            make_env(cfg.env, eval_set=eval_sets[k // group_size % len(eval_sets)], split=split)
-            for k in range(num_envs)
-        ]
-        return cls(
-            envs,
-            backbone if backbone is not None else make_backbone(cfg.backbone),
-            horizon=cfg.memory.horizon,
-            episodes=episodes or ("random" if split == "train" else "sequential"),
-            group_size=group_size,
-            memory_rule=cfg.env.memory_rule,
-            ask_agent_keep=ask_agent_keep,
-            text_observation=text_observation,
-            success_weight=cfg.reward.success_weight,
-            valid_weight=cfg.reward.valid_weight,
-            valid_offset=cfg.reward.valid_offset,
-            seed=cfg.seed if seed is None else seed,
-        )
 
     # -- torchrl hooks ---------------------------------------------------------------------------------------
 
@@ -229,6 +186,7 @@ class MemoryControlEnv(EnvBase):
             self._episode_index[k] = index
             self._task_success[k] = 0.0
             self._action_valid[k] = 1.0
+            self._first_step[k] = 1.0
         self._refresh(indices)
         return self._output()
 
@@ -266,6 +224,7 @@ class MemoryControlEnv(EnvBase):
             self._task_success[k] = success
             self._action_valid[k] = valid
             self._observations[k] = next_observation
+            self._first_step[k] = 0.0
             done[k] = bool(env_done)
             if env_done:
                 self.finished_infos[k] = self._infos[k]
@@ -330,6 +289,9 @@ class MemoryControlEnv(EnvBase):
             kept = self._kept_units[k]
             self._max_similarity[k] = float((kept @ units[row]).max()) if kept.shape[0] else -1.0
             self._descriptions[k] = observations[row].get("description", "")
+            plan = decode_plan(responses[row], actions[row])
+            self._rule_keep[k] = float(keep_rule(observations[row], contexts[row], plan[0] if plan else "",
+                                                 first=bool(self._first_step[k])))  # fmt: skip
         if self.ask_agent_keep:  # μ_Simple: one more batched agent call, asking whether to keep
             keeps = self.backbone.should_keep_batch(observations, instructions, contexts)
             for k, keep in zip(indices, keeps, strict=True):
@@ -340,6 +302,8 @@ class MemoryControlEnv(EnvBase):
             "embedding": self._embedding.clone(),
             "max_similarity": _column(self._max_similarity),
             "agent_keep": _column(self._agent_keep),
+            "rule_keep": _column(self._rule_keep),
+            "first_step": _column(self._first_step),
             "episode_index": _column(self._episode_index, torch.int64),
             "task_success": _column(self._task_success),
             "action_valid": _column(self._action_valid),

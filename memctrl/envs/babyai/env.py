@@ -65,9 +65,10 @@ from minigrid.core.roomgrid import RoomGrid
 from minigrid.envs.babyai.core.roomgrid_level import RoomGridLevel
 from PIL import Image
 
-from memctrl.envs.babyai_skills import PICKABLE, SkillError, SkillPlanner, manhattan, visible_positions
-from memctrl.envs.babyai_tasks import OBJECT_TYPES, Task
-from memctrl.envs.babyai_worlds import Reject, generate
+from memctrl.envs.babyai.encoder import parse_skill
+from memctrl.envs.babyai.skills import PICKABLE, SkillError, SkillPlanner, manhattan, visible_positions
+from memctrl.envs.babyai.tasks import OBJECT_TYPES, Task
+from memctrl.envs.babyai.worlds import Reject, generate
 
 SUBSETS = ("base", "common_sense", "complex_instruction", "spatial", "long_horizon")
 SPLITS = ("eval", "train", "val")
@@ -173,6 +174,12 @@ class BabyAIEBEnv:
         self.world_objects: dict[str, Any] = {}
 
     # ---- episodes ----
+    @staticmethod
+    def action_target(action: str) -> str | None:
+        """The object an action names (``"navigate to the red ball"`` → ``"red ball"``), if any: what the
+        hindsight label rule (``memctrl.labels``) reads."""
+        return parse_skill(action)[1]
+
     def reset(self, episode_index: int | None = None) -> dict[str, Any]:
         """Start an episode: ``episode_index``, or the next one in order (wrapping around) when ``None``."""
         if episode_index is None:

@@ -16,8 +16,8 @@ from typing import Any
 
 import torch
 
-from memctrl.backbones.encoder import ObservationEncoder
-from memctrl.backbones.planner_policy import ContextPlanner, PlannerConfig
+from memctrl.envs.babyai.encoder import ObservationEncoder
+from memctrl.envs.babyai.planner_policy import ContextPlanner, PlannerConfig
 from memctrl.memory import MemoryEntry
 
 

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from memctrl.envs.babyai_skills import manhattan
-from memctrl.envs.babyai_tasks import ResolvedGoal
+from memctrl.envs.babyai.skills import manhattan
+from memctrl.envs.babyai.tasks import ResolvedGoal
 
 _CLOSED_COST, _LOCKED_COST = 20, 100  # extra route cost (in cells) of passing a closed / locked door
 _STEPS = ((1, 0), (0, 1), (-1, 0), (0, -1))
@@ -28,7 +28,7 @@ class OracleExpert:
         seed: kept for API symmetry with stochastic experts; the oracle itself is deterministic.
 
     Examples:
-        >>> from memctrl.envs import BabyAIEBEnv
+        >>> from memctrl.envs.babyai import BabyAIEBEnv
         >>> env, expert = BabyAIEBEnv("base", render=False), OracleExpert()
         >>> obs, done = env.reset(0), False
         >>> expert.reset(env)

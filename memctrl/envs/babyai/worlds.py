@@ -18,8 +18,8 @@ from minigrid.core.constants import COLOR_NAMES
 from minigrid.core.world_object import Ball, Box, Door, Key, WorldObj
 from minigrid.envs.babyai.core.verifier import ObjDesc
 
-from memctrl.envs.babyai_skills import door_fronts, manhattan, visible_positions
-from memctrl.envs.babyai_tasks import (
+from memctrl.envs.babyai.skills import door_fronts, manhattan, visible_positions
+from memctrl.envs.babyai.tasks import (
     NOTE_TEMPLATES,
     OBJECT_TYPES,
     ConditionalInstr,

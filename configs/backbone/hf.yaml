@@ -1,0 +1,14 @@
+# Any Hugging Face image-text-to-text model as the frozen agent (memctrl/backbones/hf.py). Set backbone.model.
+# python -m memctrl.train backbone=hf backbone.model=DIR
+kind: hf
+model: null                           # a hub id or a local directory holding config.json (required)
+dtype: float32                        # float32 | bfloat16 | float16 | auto
+device: cpu                           # cpu | cuda | cuda:N
+attn_implementation: null             # null: sdpa_unpadded on cpu, else the model default | sdpa | eager
+                                      # | flash_attention_2
+trust_remote_code: false
+embedding_layer: -1                   # hidden-state index pooled for μ (0 = input embeddings, -1 = last)
+pooling: last                         # last | mean
+max_new_tokens: 256                   # tokens per response
+image_size: 224                       # px, observations are resized to this square before the processor
+context_images: 0                     # images of the last k kept observations added to the prompt

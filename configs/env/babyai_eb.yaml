@@ -1,0 +1,6 @@
+# BabyAI-EB (memctrl/envs/babyai/): EmbodiedBench's contract over BabyAI worlds, on a CPU.
+kind: babyai_eb
+seed: 0                               # world seed
+resolution: 224                       # px, head_rgb side (rendered only when the agent or expert reads images)
+memory_rule: true                     # navigation needs the target in view or in context
+num_envs: 8                           # sub-episodes per MemoryControlEnv batch (online RL)

@@ -1,0 +1,124 @@
+"""The one table of evaluated methods: what each is, how its gate is built, what it needs, and whom it must beat.
+
+Every module that names a method reads it from :data:`METHODS`; nothing parses a method's name. A method is
+
+- a ``rule`` gate (no learning: ``simple``, ``novelty``, ``rule``),
+- a learned ``head`` (μ, saved by a training stage under ``<output_dir>/heads/<name>``), or
+- a ``control`` (``none``, ``complete``, and random gates at a head's keep rate).
+
+``eval.methods`` lists exactly the methods evaluated; a control that copies a head's keep rate needs that head
+in the list too (:func:`check_methods`). Heads are named by what trained them: ``head_paper`` (BCE on the paper's
+labels), ``head_hindsight`` (BCE on our hindsight labels), ``head_rl`` (REINFORCE).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+STAGES = ("expert", "offline", "online", "eval")
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of the method table.
+
+    Attributes:
+        kind: ``"rule"``, ``"head"`` or ``"control"``.
+        gate: the ``memctrl.gates.make_gate`` gate it runs.
+        stage: the training stage that writes its head (heads only).
+        labels: the label rule its head is trained on (offline heads only).
+        copies: the head whose evaluated keep rate it copies (random controls only).
+        ask_agent_keep: the env must also ask the agent whether to keep (μ_Simple).
+        babyai_only: it needs facts only BabyAI-EB supplies (which objects a view shows).
+    """
+
+    kind: Literal["rule", "head", "control"]
+    gate: str
+    stage: str | None = None
+    labels: str | None = None
+    copies: str | None = None
+    ask_agent_keep: bool = False
+    babyai_only: bool = False
+
+
+METHODS: dict[str, Method] = {
+    "none": Method("control", "none"),
+    "complete": Method("control", "complete"),
+    "simple": Method("rule", "simple", ask_agent_keep=True),
+    "novelty": Method("rule", "novelty"),
+    "rule": Method("rule", "rule", babyai_only=True),
+    "head_paper": Method("head", "head", stage="offline", labels="paper"),
+    "head_hindsight": Method("head", "head", stage="offline", labels="hindsight"),
+    "head_rl": Method("head", "head", stage="online"),
+    "random_paper": Method("control", "random", copies="head_paper"),
+    "random_hindsight": Method("control", "random", copies="head_hindsight"),
+    "random_rl": Method("control", "random", copies="head_rl"),
+    "random1_paper": Method("control", "random_first", copies="head_paper"),
+    "random1_hindsight": Method("control", "random_first", copies="head_hindsight"),
+    "random1_rl": Method("control", "random_first", copies="head_rl"),
+}
+
+# The rivals in the paired table, in column order: a head must beat the strongest gates that do not learn.
+RIVALS = ("none", "complete", "novelty", "rule", "random", "random1")
+
+# Names used before the rename, read back from old runs' results.json by memctrl.compare.
+LEGACY_NAMES = {"head_offline": "head_paper", "random_offline": "random_paper"}
+
+
+def heads() -> list[str]:
+    """Every learned head, in table order."""
+    return [name for name, method in METHODS.items() if method.kind == "head"]
+
+
+def head_for(stage: str, labels: str | None = None) -> str:
+    """The head a stage writes (``labels`` picks the offline one)."""
+    for name, method in METHODS.items():
+        if method.kind == "head" and method.stage == stage and method.labels == labels:
+            return name
+    raise ValueError(f"no head is trained by stage {stage!r} with labels {labels!r}")
+
+
+def rivals(head: str) -> dict[str, str]:
+    """The methods ``head`` is compared with in the paired table, by column: ``random`` / ``random1`` are the
+    random controls at its own keep rate."""
+    out = {name: name for name in RIVALS if name in METHODS}
+    for name, method in METHODS.items():
+        if method.copies == head:
+            out["random" if method.gate == "random" else "random1"] = name
+    return out
+
+
+def check_methods(methods: Sequence[str], *, babyai: bool = True) -> None:
+    """Raise ``ValueError`` on an unknown method, a control without the head it copies, or a BabyAI-only method
+    on another env."""
+    for name in methods:
+        if name not in METHODS:
+            raise ValueError(f"eval.methods has unknown method {name!r}; valid methods: {list(METHODS)}")
+        method = METHODS[name]
+        if method.copies and method.copies not in methods:
+            raise ValueError(
+                f"eval.methods has {name!r}, which copies the keep rate of {method.copies!r}: "
+                f"add {method.copies!r} to eval.methods or remove {name!r}"
+            )
+        if method.babyai_only and not babyai:
+            raise ValueError(
+                f"method {name!r} reads which objects each view shows, which only BabyAI-EB supplies; "
+                f"remove it from eval.methods"
+            )
+
+
+def evaluation_order(methods: Sequence[str]) -> list[str]:
+    """``methods`` with every head before the controls that copy its keep rate."""
+    return sorted(methods, key=lambda name: METHODS[name].copies is not None)
+
+
+def needed_heads(methods: Sequence[str]) -> list[str]:
+    """The heads that evaluating ``methods`` reads."""
+    return [name for name in heads() if name in methods]
+
+
+def canonical(name: str) -> str:
+    """A method's current name, for one read back from a run made before the rename."""
+    return LEGACY_NAMES.get(name, name)
