@@ -1,4 +1,5 @@
-"""The experts: ``openai`` against a real chat-completions HTTP server on 127.0.0.1, ``hf`` with a fake backbone."""
+"""The experts: ``openai`` through the ``openai`` client against a fake chat-completions server on 127.0.0.1,
+``hf`` with a fake backbone."""
 
 from __future__ import annotations
 
@@ -6,24 +7,25 @@ import base64
 import io
 import json
 import logging
+import socket
+import sys
 import threading
 from collections import deque
+from email.message import Message
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 
 import numpy as np
 import pytest
-from omegaconf import OmegaConf
 from PIL import Image
 
-import memctrl.backbones
-import memctrl.envs
 from memctrl.envs import embodiedbench
+from memctrl.envs.babyai import OracleExpert
 from memctrl.experts import (
     APIRequestError,
     HFExpert,
     OpenAIExpert,
     RequestBudgetExceeded,
-    make_expert,
 )
 from memctrl.memory import MemoryEntry
 from tests import fake_embodiedbench
@@ -46,25 +48,32 @@ def plan(*names: str) -> str:
 
 
 class ChatServer:
-    """A chat-completions endpoint on an OS-chosen port; answers ``script`` in order: ``(status, content, delay)``."""
+    """``POST /v1/chat/completions`` on 127.0.0.1, an OS-chosen port; answers ``script`` in order.
+
+    Each scripted answer is ``(status, content, delay, headers)``: a 200 with a string content is a chat completion
+    of that text, a 200 with anything else is sent as the raw body, another status is an OpenAI-style error.
+    """
 
     def __init__(self) -> None:
-        self.script: deque[tuple[int, object, float]] = deque()
-        self.requests: list[tuple[dict, dict]] = []  # (headers, body) of every request received
+        self.script: deque[tuple[int, object, float, dict[str, str]]] = deque()
+        self.requests: list[tuple[Message, dict]] = []  # (headers, body) of every request received
         server = self
 
         class Handler(BaseHTTPRequestHandler):
             def do_POST(self) -> None:
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-                server.requests.append((dict(self.headers), body))
-                status, content, delay = (
-                    server.script.popleft() if server.script else (500, "script ran out", 0.0)
+                server.requests.append((self.headers, body))
+                status, content, delay, headers = (
+                    server.script.popleft() if server.script else (500, "script ran out", 0.0, {})
                 )
+                if self.path != "/v1/chat/completions":
+                    status, content = 404, f"no route {self.path}"
                 threading.Event().wait(delay)
                 if status == 200 and isinstance(content, str):
                     payload = {
                         "id": "c1",
                         "object": "chat.completion",
+                        "created": 0,
                         "model": body["model"],
                         "choices": [
                             {
@@ -83,6 +92,8 @@ class ChatServer:
                     self.send_response(status)
                     self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(data)))
+                    for name, value in headers.items():
+                        self.send_header(name, value)
                     self.end_headers()
                     self.wfile.write(data)
                 except (BrokenPipeError, ConnectionResetError):  # the client timed out and hung up
@@ -95,8 +106,10 @@ class ChatServer:
         self.base_url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
         threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.01}, daemon=True).start()
 
-    def answer(self, content: object, status: int = 200, delay: float = 0.0) -> ChatServer:
-        self.script.append((status, content, delay))
+    def answer(
+        self, content: object, status: int = 200, delay: float = 0.0, headers: dict[str, str] | None = None
+    ) -> ChatServer:
+        self.script.append((status, content, delay, headers or {}))
         return self
 
 
@@ -114,6 +127,7 @@ class StubEnv:
 
 @pytest.fixture
 def server():
+    pytest.importorskip("openai")  # CI installs it with .[dev]
     chat = ChatServer()
     yield chat
     chat.httpd.shutdown()
@@ -126,7 +140,7 @@ def expert_factory(server, tmp_path, monkeypatch):
 
     def build(**kwargs) -> OpenAIExpert:
         options = dict(base_url=server.base_url, model="gpt-4o-test", cache_dir=tmp_path / "cache",
-                       api_key_env="MEMCTRL_TEST_KEY", retry_base_delay_s=0.01, timeout_s=5.0)  # fmt: skip
+                       api_key_env="MEMCTRL_TEST_KEY", timeout_s=5.0, max_retries=2)  # fmt: skip
         return OpenAIExpert(**{**options, **kwargs})
 
     return build
@@ -166,7 +180,7 @@ def test_success_sends_embodiedbench_request_and_follows_the_plan_open_loop(serv
     assert (expert.planner_calls, expert.plan_errors, expert.client.requests_made) == (2, 0, 2)
 
 
-def test_malformed_json_is_an_invalid_action_and_the_replan_is_a_new_prompt(server, expert_factory):
+def test_malformed_answers_are_invalid_actions_and_the_replan_is_a_new_prompt(server, expert_factory):
     server.answer('{"executable_plan": [{"action_id": 0, "action_name": "find a Apple"')  # truncated JSON
     server.answer(plan("find a Fridge"))
     expert = expert_factory()
@@ -176,20 +190,32 @@ def test_malformed_json_is_an_invalid_action_and_the_replan_is_a_new_prompt(serv
         {"env_feedback": "Last action is invalid. The plan held no action.", "last_action_success": 0.0}
     )
     assert expert.act(StubEnv()) == "find a Fridge" and len(server.requests) == 2  # not the cached bad answer
-    server.answer(plan("fly to the moon"))  # no known action name: also invalid, never a crash
-    expert.reset(StubEnv())
-    assert expert.act(StubEnv(5)) == ""
+    # No known action name, empty text, null content (a refusal): each an invalid action, never a crash.
+    null_content = {"id": "c2", "object": "chat.completion", "created": 0, "model": "gpt-4o-test",
+                    "choices": [{"index": 0, "message": {"role": "assistant", "content": None},
+                                 "finish_reason": "stop"}]}  # fmt: skip
+    for step, answer in enumerate([plan("fly to the moon"), "", null_content], start=5):
+        server.answer(answer)
+        expert.reset(StubEnv())
+        assert expert.act(StubEnv(step)) == ""
+    assert (expert.plan_errors, len(server.requests)) == (4, 5)
 
 
-def test_429_and_5xx_are_retried_with_backoff(server, expert_factory, caplog):
-    server.answer("rate limited", status=429).answer("oops", status=500).answer("busy", status=503)
+def test_429_with_retry_after_and_5xx_are_retried_by_the_client(server, expert_factory, caplog):
+    server.answer("rate limited", status=429, headers={"Retry-After": "0"}).answer("busy", status=503)
     server.answer(plan("find a Fridge"))
-    expert = expert_factory(max_retries=3)
+    expert = expert_factory(max_retries=2)
     expert.reset(StubEnv())
     with caplog.at_level(logging.WARNING, logger="memctrl.experts.api"):
         assert expert.act(StubEnv()) == "find a Fridge"
-    assert expert.client.requests_made == 4 and len(server.requests) == 4
-    assert "HTTP 429" in caplog.text and "retry 3/3" in caplog.text and KEY not in caplog.text
+    assert expert.client.requests_made == 3 and len(server.requests) == 3
+    assert "HTTP 429" in caplog.text and "HTTP 503" in caplog.text and KEY not in caplog.text
+    server.answer("rate limited", status=429, headers={"Retry-After": "0"})
+    server.answer("rate limited", status=429, headers={"Retry-After": "0"})
+    with pytest.raises(
+        APIRequestError, match=r"failed after 2 requests: .*still rate limited after every retry"
+    ):
+        expert_factory(max_retries=1).act(StubEnv(1))
 
 
 def test_a_timed_out_request_is_retried_and_persistent_timeouts_raise(server, expert_factory):
@@ -200,17 +226,33 @@ def test_a_timed_out_request_is_retried_and_persistent_timeouts_raise(server, ex
     server.answer(plan("find a Apple"), delay=1.0).answer(plan("find a Apple"), delay=1.0)
     expert = expert_factory(timeout_s=0.3, max_retries=1)
     expert.reset(StubEnv())
-    with pytest.raises(APIRequestError, match=r"failed 2 times; last error: no answer within timeout_s=0\.3"):
+    with pytest.raises(APIRequestError, match=r"no answer within timeout_s=0\.3 in 2 requests"):
         expert.act(StubEnv(3))
 
 
-def test_request_budget_counts_retries_and_raises_when_used_up(server, expert_factory):
-    server.answer("rate limited", status=429).answer("rate limited", status=429).answer(plan("find a Apple"))
-    expert = expert_factory(max_requests=2)
+def test_an_unreachable_server_names_the_url_and_what_to_check(server, tmp_path):
+    with socket.socket() as probe:  # a port on 127.0.0.1 that nothing listens on once closed
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    expert = OpenAIExpert(base_url=f"http://127.0.0.1:{port}/v1", model="m", cache_dir=tmp_path, api_key_env="",
+                          max_retries=0, timeout_s=2.0)  # fmt: skip
     expert.reset(StubEnv())
+    with pytest.raises(APIRequestError, match=rf"127\.0\.0\.1:{port}/v1/chat/completions \(model 'm'\): could not "
+                       r"connect in 1 request .*check that the server is running"):  # fmt: skip
+        expert.act(StubEnv())
+
+
+def test_request_budget_counts_retries_and_raises_when_used_up(server, expert_factory):
+    server.answer("rate limited", status=429, headers={"Retry-After": "0"})
+    server.answer("rate limited", status=429, headers={"Retry-After": "0"}).answer(plan("find a Apple"))
+    expert = expert_factory(max_requests=2, max_retries=5)
+    expert.reset(StubEnv())
+    with pytest.raises(RequestBudgetExceeded, match=r"budget of 2 HTTP requests .*; last: .*429"):
+        expert.act(StubEnv())
+    assert len(server.requests) == 2 and expert.client.requests_made == 2
     with pytest.raises(RequestBudgetExceeded, match="budget of 2 HTTP requests"):
         expert.act(StubEnv())
-    assert len(server.requests) == 2
+    assert len(server.requests) == 2  # a used-up budget sends nothing
 
 
 def test_a_cached_answer_costs_no_request(server, expert_factory):
@@ -232,17 +274,20 @@ def test_errors_that_cannot_be_retried_raise_at_once_and_never_show_the_key(serv
     server.answer(f"Incorrect API key provided: {KEY}.", status=401)
     expert = expert_factory()
     expert.reset(StubEnv())
-    with pytest.raises(APIRequestError, match=r"HTTP 401.*\[redacted\]") as error:
+    with pytest.raises(APIRequestError, match=r"/v1/chat/completions \(model 'gpt-4o-test'\) failed after 1 "
+                       r"request: .*401.*\[redacted\].*check the API key in \$MEMCTRL_TEST_KEY") as error:  # fmt: skip
         expert.act(StubEnv())
     assert KEY not in str(error.value) and len(server.requests) == 1
+    assert error.value.__cause__ is None and error.value.__suppress_context__  # no client traceback chained
     server.answer({"not": "chat completions"})
     with pytest.raises(APIRequestError, match="chat-completions format"):
         expert.act(StubEnv(1))
 
 
 def test_the_key_never_appears_in_any_file_under_the_output_dir(server, expert_factory, tmp_path, caplog):
-    server.answer("rate limited", status=429).answer(plan("find a Apple")).answer("not json")
-    with caplog.at_level(logging.DEBUG):
+    server.answer("rate limited", status=429, headers={"Retry-After": "0"}).answer(plan("find a Apple"))
+    server.answer("not json")
+    with caplog.at_level(logging.DEBUG):  # every logger: memctrl's, openai's and its HTTP client's
         expert = expert_factory()
         expert.reset(StubEnv())
         expert.act(StubEnv())
@@ -260,12 +305,20 @@ def test_the_key_comes_only_from_the_environment(server, tmp_path, monkeypatch):
         OpenAIExpert(
             base_url=server.base_url, model="m", cache_dir=tmp_path, api_key_env="MEMCTRL_MISSING_KEY"
         )
+    monkeypatch.setenv("OPENAI_API_KEY", KEY)  # must not reach a server that was given no key
     server.answer(plan("find a Apple"))
-    local = OpenAIExpert(
-        base_url=server.base_url, model="m", cache_dir=tmp_path, api_key_env=""
-    )  # a local server
+    local = OpenAIExpert(base_url=server.base_url, model="m", cache_dir=tmp_path, api_key_env="")
     local.reset(StubEnv())
-    assert local.act(StubEnv()) == "find a Apple" and "Authorization" not in server.requests[0][0]
+    assert local.act(StubEnv()) == "find a Apple"
+    assert server.requests[0][0]["Authorization"] == "Bearer EMPTY"  # vLLM's placeholder
+
+
+def test_a_missing_openai_package_says_what_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "openai", None)  # `import openai` raises ImportError
+    with pytest.raises(
+        ImportError, match=r"pip install 'memctrl\[openai\]' \(or pip install -e '\.\[openai\]'"
+    ):
+        OpenAIExpert(base_url="http://127.0.0.1:9/v1", model="m", cache_dir=tmp_path, api_key_env="")
 
 
 def test_openai_expert_plays_an_embodiedbench_episode(server, expert_factory, monkeypatch, tmp_path):
@@ -321,22 +374,22 @@ def test_hf_expert_decodes_the_backbones_plan_and_prompts_with_the_whole_history
         expert.update(OK)
 
 
-def test_make_expert_selects_by_kind_and_validates(server, tmp_path, monkeypatch):
+def test_make_expert_builds_each_kind_from_its_config_group(server, tmp_path, monkeypatch):
+    from hydra import compose, initialize_config_dir
+
+    import memctrl.factories
+    from memctrl.factories import make_expert
+
+    def composed(*overrides):
+        with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "configs"), version_base="1.3"):
+            return compose(config_name="default", overrides=[f"output_dir={tmp_path}", *overrides])
+
     monkeypatch.setenv("OPENAI_API_KEY", KEY)
-    block = OmegaConf.create({"kind": "openai", "base_url": server.base_url, "model": "gpt-4o", "cache_dir": None,
-                              "api_key_env": "OPENAI_API_KEY", "max_requests": 7, "timeout_s": 3, "p_random": 0.25})  # fmt: skip
-    expert = make_expert(block, output_dir=tmp_path)
-    assert isinstance(expert, OpenAIExpert) and expert.client.max_requests == 7
-    assert expert.client.cache_dir == tmp_path / "expert" / "cache"
-    with pytest.raises(ValueError, match="no output_dir"):
-        make_expert(block)
-    with pytest.raises(ValueError, match=r"needs \['expert.model'\]"):
-        make_expert(OmegaConf.merge(block, {"model": None}), output_dir=tmp_path)
-    with pytest.raises(ValueError, match=r"'gpt' is not one of \('oracle', 'openai', 'hf'\)"):
-        make_expert({"kind": "gpt"})
-    with pytest.raises(ValueError, match="needs an expert.backbone block"):
-        make_expert({"kind": "hf"})
-    monkeypatch.setattr(memctrl.backbones, "make_backbone", lambda cfg: PlanBackbone(plan(cfg["model"])))
-    hf = make_expert({"kind": "hf", "backbone": {"kind": "hf", "model": "find a Fridge"}})
+    cfg = composed("expert=openai", f"expert.base_url={server.base_url}", "expert.max_requests=7", "expert.p_random=0.25")
+    expert = make_expert(cfg, tmp_path, seed=0)
+    assert isinstance(expert.expert, OpenAIExpert) and expert.p_random == 0.25
+    assert expert.expert.client.max_requests == 7 and expert.expert.client.cache_dir == tmp_path / "expert" / "cache"
+    monkeypatch.setattr(memctrl.factories, "make_backbone", lambda cfg: PlanBackbone(plan(cfg["model"])))
+    hf = make_expert(composed("expert=hf", "expert.backbone.model=find a Fridge"), tmp_path, seed=0).expert
     assert isinstance(hf, HFExpert) and hf.act(StubEnv()) == "find a Fridge"
-    assert isinstance(make_expert(OmegaConf.merge(block, {"kind": "oracle"})), memctrl.envs.OracleExpert)
+    assert isinstance(make_expert(composed(), tmp_path, seed=0).expert, OracleExpert)

@@ -1,5 +1,5 @@
 """``expert.kind: openai``: any OpenAI-compatible chat-completions endpoint as the expert (GPT-4o as in the paper,
-or a local vLLM / lmdeploy server).
+or a local vLLM / lmdeploy server), spoken through the ``openai`` package (``pip install 'memctrl[openai]'``).
 
 Each planner call is one user turn built by ``memctrl.backbones.prompts.action_messages`` (EmbodiedBench's prompt
 shape, with the paper's Important Rules), the image sent as a PNG data URL, and EmbodiedBench's output schema as
@@ -8,13 +8,13 @@ executable action makes ``act`` return ``""``, which the env counts as an invali
 
 What a run costs and what it leaves behind:
 
-* **Key.** Read from the environment variable named by ``api_key_env`` and sent only in the ``Authorization``
-  header; it is not stored in the cache, logged, or put in error messages (server error bodies are redacted).
+* **Key.** Read from the environment variable named by ``api_key_env`` and given only to the ``openai`` client;
+  it is not stored in the cache, logged, or put in error messages (server error texts are redacted).
 * **Cache.** Every answer is stored under ``cache_dir`` as ``<sha256>.json`` = ``{"model", "content"}``, keyed by
   the model, the messages and the generation settings, so a rerun of the same episodes sends no request.
-* **Retries.** HTTP 429, 5xx, timeouts and dropped connections are retried with exponential backoff
-  (``retry_base_delay_s · 2^attempt``, at least the server's ``Retry-After``); other errors raise
-  ``APIRequestError`` at once. Each request has ``timeout_s``.
+* **Retries.** The ``openai`` client retries 429, 408, 409, 5xx, timeouts and dropped connections up to
+  ``max_retries`` times with its own exponential backoff, or the server's ``Retry-After``; what still fails, and
+  every other error, raises ``APIRequestError``. Each request has ``timeout_s``.
 * **Budget.** At most ``max_requests`` HTTP requests per expert (retries included; cache hits are free); one more
   raises ``RequestBudgetExceeded``.
 """
@@ -23,14 +23,10 @@ from __future__ import annotations
 
 import base64
 import hashlib
-import http.client
 import io
 import json
 import logging
 import os
-import time
-import urllib.error
-import urllib.request
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -39,6 +35,7 @@ import numpy as np
 from PIL import Image
 
 from memctrl.backbones.prompts import action_messages
+from memctrl.errors import ConfigError, MemCtrlError, MissingDependencyError
 from memctrl.experts.base import PlanningExpert
 from memctrl.memory import MemoryEntry
 
@@ -88,12 +85,27 @@ RESPONSE_FORMAT = {
 }
 
 
-class RequestBudgetExceeded(RuntimeError):
+class RequestBudgetExceeded(MemCtrlError, RuntimeError):
     """The expert used up its ``max_requests`` HTTP requests."""
 
 
-class APIRequestError(RuntimeError):
+class APIRequestError(MemCtrlError, RuntimeError):
     """The endpoint refused a request, kept failing after every retry, or did not speak chat-completions."""
+
+
+# What to check after an HTTP error the client did not, or no longer, retry; `{key}` is api_key_env.
+STATUS_HINTS = {
+    400: "the server refused the request: check that the model takes images and a json_schema response_format",
+    401: "check the API key in ${key}",
+    403: "check that the API key in ${key} may use this model",
+    404: "check that base_url is the API root (e.g. https://api.openai.com/v1, http://localhost:8000/v1) and that "
+    "the server serves the model",
+    422: "the server refused the request: check that the model takes images and a json_schema response_format",
+    429: "still rate limited after every retry: raise expert.max_retries or lower the request rate",
+}
+# Statuses the openai client retries besides 5xx (its `_should_retry`): failing on one after the budget cut the
+# retries short is the budget's doing, not the server's.
+RETRIED_STATUSES = (408, 409, 429)
 
 
 def image_data_url(rgb: np.ndarray) -> str:
@@ -119,17 +131,19 @@ def openai_messages(messages: list[dict[str, Any]], images: Sequence[np.ndarray]
 
 
 class ChatCompletionsClient:
-    """``POST {base_url}/chat/completions`` with a disk cache, retries, a timeout and a request budget.
+    """``openai``'s ``chat.completions.create`` behind a disk cache and a request budget.
 
     Keyword Args:
         base_url: the API root, e.g. ``https://api.openai.com/v1`` or ``http://localhost:8000/v1``.
         model: the model name sent with each request.
         cache_dir: where answers are cached.
-        api_key_env: the environment variable holding the key; ``""`` sends no key (a local server).
+        api_key_env: the environment variable holding the key; ``""`` for a server without authentication
+            (sends vLLM's placeholder key ``EMPTY``).
         max_requests: HTTP requests allowed (retries included).
         timeout_s: seconds per request.
         max_retries: retries of one request after a 429, a 5xx, a timeout or a dropped connection.
-        retry_base_delay_s: the first backoff delay; it doubles with each retry.
+        retry_base_delay_s: accepted for existing configs and unused: the ``openai`` client backs off on its own
+            (exponentially, or as the server's ``Retry-After`` says).
         temperature: sampling temperature (EmbodiedBench uses 0).
         max_tokens: the most tokens per answer (EmbodiedBench uses 2048).
         response_format: the ``response_format`` sent; ``None`` sends none.
@@ -150,9 +164,16 @@ class ChatCompletionsClient:
         max_tokens: int = 2048,
         response_format: dict[str, Any] | None = RESPONSE_FORMAT,
     ) -> None:
+        try:
+            import openai
+        except ImportError as err:
+            raise MissingDependencyError(
+                "expert.kind=openai needs the openai package: pip install 'memctrl[openai]' "
+                "(or pip install -e '.[openai]' from a checkout)"
+            ) from err
         if api_key_env:
             if api_key_env not in os.environ:
-                raise ValueError(
+                raise ConfigError(
                     f"the environment variable {api_key_env!r} named by api_key_env is not set: export the API key "
                     f"there, or set api_key_env to '' for a server without authentication"
                 )
@@ -163,18 +184,29 @@ class ChatCompletionsClient:
             raise ValueError(
                 f"max_requests and max_retries must be >= 0, got {max_requests} and {max_retries}"
             )
-        self.url = base_url.rstrip("/") + "/chat/completions"
+        self.base_url = base_url.rstrip("/")
         self.model = model
         self.cache_dir = Path(cache_dir)
+        self.api_key_env = api_key_env
         self.max_requests = max_requests
         self.timeout_s = timeout_s
         self.max_retries = max_retries
-        self.retry_base_delay_s = retry_base_delay_s
         self.generation = {"temperature": temperature, "max_tokens": max_tokens}
         if response_format is not None:
             self.generation["response_format"] = response_format
         self.requests_made = 0
         self.cache_hits = 0
+        # The HTTP client's hooks see every request the openai client sends, its retries included.
+        http_client = openai.DefaultHttpxClient(
+            event_hooks={"request": [self._count_request], "response": [self._warn_on_retryable]}
+        )
+        self._openai = openai.OpenAI(
+            base_url=self.base_url,
+            api_key=self._api_key or "EMPTY",  # never None: openai would send $OPENAI_API_KEY to this server
+            timeout=timeout_s,
+            max_retries=max_retries,
+            http_client=http_client,
+        )
 
     def complete(self, messages: list[dict[str, Any]]) -> str:
         """The assistant's text for ``messages`` (``""`` when it sent none), from the cache or the endpoint."""
@@ -184,71 +216,102 @@ class ChatCompletionsClient:
         if path.is_file():
             self.cache_hits += 1
             return json.loads(path.read_text(encoding="utf-8"))["content"]
-        content = self._content(self._post(encoded))
+        content = self._create(body)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"model": self.model, "content": content}), encoding="utf-8")
         tmp.replace(path)  # atomic: an interrupted run never leaves a half-written answer behind
         return content
 
-    def _post(self, body: bytes) -> bytes:
-        headers = {"Content-Type": "application/json"}
-        if self._api_key is not None:
-            headers["Authorization"] = f"Bearer {self._api_key}"
-        last_error = ""
-        for attempt in range(self.max_retries + 1):
-            if self.requests_made >= self.max_requests:
-                raise RequestBudgetExceeded(
-                    f"the expert's budget of {self.max_requests} HTTP requests to {self.url} is used up "
-                    f"({self.cache_hits} answers came from the cache); raise expert.max_requests, or rerun to "
-                    f"reuse the cache in {self.cache_dir}"
-                )
-            self.requests_made += 1
-            request = urllib.request.Request(self.url, data=body, headers=headers, method="POST")
-            retry_after = 0.0
-            try:
-                with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
-                    return response.read()
-            except urllib.error.HTTPError as err:
-                detail = self._redact(err.read()[:500].decode("utf-8", errors="replace"))
-                if err.code != 429 and err.code < 500:
-                    raise APIRequestError(f"{self.url} answered HTTP {err.code}: {detail}") from None
-                last_error = f"HTTP {err.code}: {detail}"
-                retry_after = _seconds(err.headers.get("Retry-After"))
-            except TimeoutError:
-                last_error = f"no answer within timeout_s={self.timeout_s}"
-            except urllib.error.URLError as err:
-                last_error = f"connection failed: {err.reason}"
-            except (ConnectionError, http.client.HTTPException) as err:
-                last_error = f"connection dropped: {err!r}"
-            if attempt < self.max_retries:
-                delay = max(self.retry_base_delay_s * 2**attempt, retry_after)
-                logger.warning(
-                    "%s: %s; retry %d/%d in %.2fs", self.url, last_error, attempt + 1, self.max_retries, delay
-                )
-                time.sleep(delay)
-        raise APIRequestError(f"{self.url} failed {self.max_retries + 1} times; last error: {last_error}")
+    def _create(self, body: dict[str, Any]) -> str:
+        import openai  # present: the constructor imported it
 
-    def _content(self, payload: bytes) -> str:
+        remaining = self.max_requests - self.requests_made
+        if remaining <= 0:
+            raise RequestBudgetExceeded(self._budget_message())
+        # The budget caps this call's retries, so the client never sends a request past it.
+        retries = min(self.max_retries, remaining - 1)
+        sent_before = self.requests_made
         try:
-            content = json.loads(payload)["choices"][0]["message"]["content"]
-        except (json.JSONDecodeError, KeyError, IndexError, TypeError) as err:
+            completion = self._openai.with_options(max_retries=retries).chat.completions.create(**body)
+        except openai.APIError as err:
+            # `from None` everywhere: the client's exception holds the request, and with it the key.
+            message = self._error_message(err, self.requests_made - sent_before)
+            if retries < self.max_retries and _retryable(err) and self.requests_made >= self.max_requests:
+                raise RequestBudgetExceeded(f"{self._budget_message()}; last: {message}") from None
+            raise APIRequestError(message) from None
+        try:
+            content = completion.choices[0].message.content
+        except (AttributeError, IndexError, TypeError):
             raise APIRequestError(
-                f"{self.url} did not answer in the chat-completions format (choices[0].message.content): "
-                f"{self._redact(payload[:300].decode('utf-8', errors='replace'))!r}"
-            ) from err
+                f"{self._where()} did not answer in the chat-completions format (choices[0].message.content): "
+                f"{self._redact(str(completion))[:300]!r}"
+            ) from None
         return content or ""  # null content (a refusal): no plan, an invalid action
+
+    def _count_request(self, request: Any) -> None:
+        self.requests_made += 1
+
+    def _warn_on_retryable(self, response: Any) -> None:
+        if response.status_code in RETRIED_STATUSES or response.status_code >= 500:
+            logger.warning(
+                "%s answered HTTP %d (request %d of max_requests=%d); the openai client retries each request up "
+                "to max_retries=%d times",
+                self._where(),
+                response.status_code,
+                self.requests_made,
+                self.max_requests,
+                self.max_retries,
+            )
+
+    def _where(self) -> str:
+        return f"{self.base_url}/chat/completions (model {self.model!r})"
+
+    def _budget_message(self) -> str:
+        return (
+            f"the expert's budget of {self.max_requests} HTTP requests to {self.base_url} is used up "
+            f"({self.cache_hits} answers came from the cache); raise expert.max_requests, or rerun to reuse the "
+            f"cache in {self.cache_dir}"
+        )
+
+    def _error_message(self, err: Exception, requests: int) -> str:
+        import openai
+
+        tries = f"{requests} request{'' if requests == 1 else 's'}"
+        if isinstance(err, openai.APITimeoutError):
+            return (
+                f"{self._where()}: no answer within timeout_s={self.timeout_s} in {tries}; raise expert.timeout_s "
+                f"or check the server's load"
+            )
+        if isinstance(err, openai.APIConnectionError):
+            return (
+                f"{self._where()}: could not connect in {tries} ({self._redact(repr(err.__cause__))}); check that "
+                f"the server is running and that base_url is right"
+            )
+        if isinstance(err, openai.APIStatusError):
+            answer = self._redact(err.message)[:500]
+            return f"{self._where()} failed after {tries}: {answer}; {self._hint(err.status_code)}"
+        answer = self._redact(str(err))[:300]
+        return f"{self._where()} did not answer in the chat-completions format: {answer}"
+
+    def _hint(self, status: int) -> str:
+        if status in (401, 403) and not self.api_key_env:
+            return "the server wants a key: set expert.api_key_env to the environment variable holding it"
+        if status >= 500:
+            return "the server kept failing after every retry: check its logs"
+        return STATUS_HINTS.get(status, "see the server's answer").format(key=self.api_key_env)
 
     def _redact(self, text: str) -> str:
         return text.replace(self._api_key, "[redacted]") if self._api_key else text
 
 
-def _seconds(retry_after: str | None) -> float:
-    """``Retry-After`` in seconds; 0 when absent or an HTTP date (the exponential backoff applies then)."""
-    try:
-        return float(retry_after or 0.0)
-    except ValueError:
-        return 0.0
+def _retryable(err: Exception) -> bool:
+    """Whether the openai client retries ``err``: a timeout, a dropped connection, a 408/409/429 or a 5xx."""
+    import openai
+
+    if isinstance(err, openai.APIStatusError):
+        return err.status_code in RETRIED_STATUSES or err.status_code >= 500
+    return isinstance(err, openai.APIConnectionError)
 
 
 class OpenAIExpert(PlanningExpert):
