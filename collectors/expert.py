@@ -13,7 +13,7 @@ embedding ignores the context).
 An expert that never fails gives almost no negatives under the paper's rule (GPT-4o succeeds ~57% of the time),
 so ``FallibleExpert`` replaces the expert's action by a uniformly random skill with probability ``p_random``.
 
-The buffer is a ``TensorDictReplayBuffer`` on ``LazyMemmapStorage`` holding tensors only (torchrl-0.14 notes §5:
+The buffer is a ``TensorDictReplayBuffer`` on ``LazyMemmapStorage`` holding tensors only (torchrl 0.14's
 memmap storage corrupts per-row strings), with the text in a ``texts.jsonl`` side file, and torchrl's
 ``PrioritizedSampler`` with priorities 1 / class frequency: class-balanced sampling.
 """

@@ -1,12 +1,12 @@
 """Online rollouts of the frozen agent + memory head with torchrl's collectors, in complete episodes.
 
-REINFORCE needs Monte-Carlo returns over whole episodes, and fixed-frame batches cut them (torchrl-0.14 notes
-§8.7), so batches are ``trajs_per_batch`` complete episodes laid flat (``traj_format="cat"``).
+REINFORCE needs Monte-Carlo returns over whole episodes, and fixed-frame batches cut them, so
+batches are ``trajs_per_batch`` complete episodes laid flat (``traj_format="cat"``).
 
 ``num_workers > 1`` runs torchrl's ``MultiSyncCollector`` (or ``MultiAsyncCollector``) with one process per
 worker, each building its own ``MemoryControlEnv`` and agent from the config (``MemoryEnvFactory``); the batches
 come back to the main process, which is where any buffer is extended (strings do not survive shared buffers,
-torchrl-0.14 notes §8.1). ``backend: ray`` hands the same factory to torchrl's ``RayCollector``.
+in torchrl 0.14). ``backend: ray`` hands the same factory to torchrl's ``RayCollector``.
 """
 
 from __future__ import annotations

@@ -56,7 +56,8 @@ collector:
 
 eval:
   methods: [none, complete, simple, head_paper, head_rl, random_paper, random_rl, novelty, head_hindsight,
-            random_hindsight]         # exactly what is evaluated (memctrl/methods.py lists every method)
+            random_hindsight, rule, random1_paper, random1_hindsight, random1_rl]
+                                      # exactly what is evaluated (memctrl/methods.py lists every method)
   episodes: 50                        # eval episodes per subset
   split: eval                         # eval | val (BabyAI-EB's held-out split, for choosing settings)
   num_envs: 10                        # sub-episodes per batch

@@ -69,7 +69,7 @@ class MemoryBCELoss(LossModule):
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        # A live property, so set_keys(...) is always reflected (see torchrl-0.14 notes §1).
+        # A live property, so set_keys(...) is always reflected: torchrl's own loss modules resolve keys the same way.
         return [*self.actor_network.in_keys, self.tensor_keys.label]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:

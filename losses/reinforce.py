@@ -108,7 +108,7 @@ class MemoryReinforceLoss(LossModule):
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        # A live property, so set_keys(...) is always reflected (see torchrl-0.14 notes §1).
+        # A live property, so set_keys(...) is always reflected: torchrl's own loss modules resolve keys the same way.
         keys = self.tensor_keys
         group = [keys.group] if self.baseline == "loo" else []
         return [*self.actor_network.in_keys, keys.action, keys.reward, keys.done, *group]

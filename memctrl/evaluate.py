@@ -34,6 +34,7 @@ from memctrl.envs.memory_env import MemoryControlEnv
 from memctrl.errors import run_cli
 from memctrl.experts.results import summarize_results, write_episode_result
 from memctrl.factories import log_metrics, make_backbone, make_memory_env, make_method_gate
+from memctrl.gates import rate_after_first
 from memctrl.methods import METHODS, evaluation_order
 from memctrl.metrics import EpisodeRecord, paired_comparisons, summarize
 from memctrl.parallel import run_jobs
@@ -94,8 +95,11 @@ def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], output_di
     tag = tag if cfg.eval.split == "eval" else f"{cfg.eval.split}_{tag}"
     out: dict[str, dict] = {}
     for method in evaluation_order(methods):  # a random control copies its head's keep rate: heads go first
-        copies = METHODS[method].copies
-        keep_rate = out[copies]["kept_fraction"] if copies else None
+        copies, keep_rate = METHODS[method].copies, None
+        if copies:
+            keep_rate = out[copies]["kept_fraction"]
+            if METHODS[method].gate == "random_first":
+                keep_rate = rate_after_first(keep_rate, out[copies]["steps"])
         key = cache_key(cfg, method, keep_rate)
         path = output_dir / "eval" / tag / f"{method}.json"
         cached = _read_cached(path)

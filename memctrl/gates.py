@@ -5,7 +5,8 @@
 - ``head``: μ, thresholded at p = 0.5 at evaluation, sampled while training online;
 - ``random``: keep with probability p, set to a given head's keep rate (a control any learned gate must beat);
 - ``random_first``: ``random``, except that the first step of an episode is always kept (the start is where an
-  agent most needs a memory, so a random control that keeps it is the fairer one);
+  agent most needs a memory, so a random control that keeps it is the fairer one); :func:`rate_after_first`
+  lowers the rate of the other steps so that the expected keep rate stays the copied head's;
 - ``novelty``: keep iff the embedding's cosine similarity to every kept entry is below a threshold;
 - ``rule``: :func:`keep_rule`, a hand-written rule on what the agent can know (the env computes it as
   ``rule_keep``). It is the strongest gate here that does not learn.
@@ -94,6 +95,13 @@ class _Gate(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set("action", self.rule(tensordict.get(self.in_keys[0])))
         return tensordict
+
+
+def rate_after_first(keep_rate: float, mean_steps: float) -> float:
+    """The keep probability of the steps after the first that gives an episode of ``mean_steps`` steps the
+    expected keep fraction ``keep_rate`` when its first step is always kept (to first order in the length)."""
+    first = 1.0 / max(1.0, mean_steps)
+    return min(1.0, max(0.0, (keep_rate - first) / (1.0 - first))) if first < 1.0 else keep_rate
 
 
 def make_gate(

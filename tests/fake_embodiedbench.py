@@ -1,4 +1,4 @@
-"""A test double of EmbodiedBench's ``EBAlfEnv`` and ``EBHabEnv`` (commit b247936; notes/embodiedbench.md §2-3).
+"""A test double of EmbodiedBench's ``EBAlfEnv`` and ``EBHabEnv`` (EmbodiedBench commit b247936).
 
 It keeps what the adapters rely on and nothing of the simulators: the constructor signatures and ``ValidEvalSets``
 asserts (ALFRED spells ``spatial``, Habitat ``spatial_relationship``; Habitat's default ``'train'`` fails); the

@@ -280,3 +280,21 @@ def test_memory_control_env_runs_over_an_adapter(eb):
     # EchoBackbone acts with skill len(context) % 8 <= 2: always a "navigate to" action, valid, never a success.
     assert rollout["next", "reward"].eq(1.0).all()
     assert [e.current_episode_index for e in envs] == [0, 1] and [e._env_step for e in envs] == [5, 5]
+
+
+def test_a_recipe_without_embodiedbench_stops_with_one_line_and_no_traceback(tmp_path):
+    import os
+    import subprocess
+
+    from tests.tiny_models import tiny_model_dir
+
+    model = tiny_model_dir("qwen2_5_vl")
+    cmd = [sys.executable, "-m", "memctrl.train", "+recipes=eb_alfred_qwen2_5_vl_7b", f"backbone.model={model}",
+           "backbone.device=cpu", "backbone.dtype=float32", f"output_dir={tmp_path}", "progress=false"]  # fmt: skip
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "HYDRA_FULL_ERROR": "0"})  # fmt: skip
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and "EmbodiedBench is not installed" in last

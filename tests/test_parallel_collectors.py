@@ -78,7 +78,7 @@ def assert_sane(batch: TensorDictBase, cfg) -> None:
     assert (batch["embedding"].norm(dim=-1) > 0).all(), "every acted-on observation is embedded"
     done = nxt["done"].reshape(-1)
     assert (nxt["embedding"][done] == 0).all() and (nxt["embedding"][~done].norm(dim=-1) > 0).all()
-    # torchrl-0.14 notes §8.1: strings come back from the workers as written, not as the spec's example_data.
+    # torchrl 0.14: strings come back from the workers as written, not as the spec's example_data.
     assert all(text.startswith("You are in room") for text in batch["description"])
 
 

@@ -22,7 +22,7 @@ from memctrl.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = {"none", "complete", "simple", "head_paper", "head_rl", "random_paper", "random_rl", "novelty",
-           "head_hindsight", "random_hindsight"}  # fmt: skip
+           "head_hindsight", "random_hindsight", "rule", "random1_paper", "random1_hindsight", "random1_rl"}  # fmt: skip
 ONE_HEAD = ("expert.labels=[paper]", "online.init=head_paper")  # a run with head_paper as its only offline head
 
 
@@ -60,7 +60,7 @@ def test_toy_run_writes_every_method_in_the_results_schema(toy_run):
     # Each head against each baseline on the same episodes, in results.json and results.md.
     assert set(on_disk["paired"]) == {"head_paper", "head_rl", "head_hindsight"}
     for head, comparisons in on_disk["paired"].items():
-        assert set(comparisons) == {"none", "complete", "novelty", "random"}  # the rivals that were evaluated
+        assert set(comparisons) == {"none", "complete", "novelty", "rule", "random", "random1"}
         rival = "random_" + head.removeprefix("head_")
         expected = on_disk["methods"][head]["success"]["avg"] - on_disk["methods"][rival]["success"]["avg"]
         assert comparisons["random"]["diff"] == pytest.approx(expected)
