@@ -14,7 +14,7 @@ from omegaconf import DictConfig
 
 from memctrl.backbones.base import Backbone
 from memctrl.envs.memory_env import MemoryControlEnv
-from memctrl.errors import MissingDependencyError
+from memctrl.errors import ConfigError, MissingDependencyError
 
 BACKBONE_KINDS = ("planner", "hf")
 ENV_KINDS = ("babyai_eb", "eb_alfred", "eb_habitat")
@@ -37,7 +37,10 @@ def make_backbone(cfg: Any) -> Backbone:
     if cfg.kind == "hf":
         from memctrl.backbones.hf import HFBackbone
 
-        return HFBackbone.from_config(cfg)
+        try:
+            return HFBackbone.from_config(cfg)
+        except (ValueError, OSError) as err:  # a bad option, or a model that cannot be found or read
+            raise ConfigError(f"backbone=hf with backbone.model={cfg.model!r}: {err}") from err
     raise ValueError(f"backbone.kind={cfg.kind!r} is not one of {list(BACKBONE_KINDS)}")
 
 
