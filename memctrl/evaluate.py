@@ -173,24 +173,29 @@ def evaluate_gate(
                 f"choose eval.episodes in [1, {available}]"
             )
         subset_dir = None if results_dir is None else results_dir / subset / "results"
-        records.extend(_play(env, gate, subset, num_episodes, desc=f"{desc}/{subset}", progress=cfg.progress,
-                             results_dir=subset_dir))  # fmt: skip
+        records.extend(play_episodes(env, gate, subset, num_episodes, desc=f"{desc}/{subset}",
+                                     progress=cfg.progress, results_dir=subset_dir))  # fmt: skip
         if subset_dir is not None:
             summarize_results(subset_dir)
         env.close()
     return records
 
 
-def _play(
+def play_episodes(
     env: MemoryControlEnv,
     gate: TensorDictModuleBase,
     subset: str,
     num_episodes: int,
     *,
-    desc: str,
-    progress: bool,
-    results_dir: Path | None,
+    desc: str = "eval",
+    progress: bool = False,
+    results_dir: Path | None = None,
 ) -> list[EpisodeRecord]:
+    """Play episodes ``0 .. num_episodes - 1`` of a ``MemoryControlEnv`` (built with ``episodes="sequential"``)
+    with ``gate`` deciding b deterministically; one ``EpisodeRecord`` per episode, in episode order.
+
+    Any ``MemoryControlEnv`` works, over any embodied env: this is the loop ``evaluate_gate`` runs per subset.
+    """
     batch = env.batch_size[0]
     done_episodes: dict[int, EpisodeRecord] = {}
     steps, kept, invalid = [0] * batch, [0] * batch, [0] * batch
