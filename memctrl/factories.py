@@ -59,7 +59,9 @@ def make_embodied_env(cfg: Any, *, eval_set: str, split: str, render: bool = Fal
     if cfg.kind in ("eb_alfred", "eb_habitat"):
         from memctrl.envs.embodiedbench import make_embodiedbench_env
 
-        return make_embodiedbench_env(cfg.kind, eval_set=eval_set, split=split, resolution=cfg.resolution)
+        return make_embodiedbench_env(cfg.kind, eval_set=eval_set, split=split, resolution=cfg.resolution,
+                                      empty_plan=cfg.empty_plan, step_retries=cfg.step_retries,
+                                      retry_delay_s=cfg.retry_delay_s)  # fmt: skip
     raise ValueError(f"env.kind={cfg.kind!r} is not one of {list(ENV_KINDS)}")
 
 
@@ -142,6 +144,7 @@ def make_expert(cfg: DictConfig, output_dir: Path, *, seed: int) -> Any:
             max_retries=expert.max_retries,
             temperature=expert.temperature,
             max_tokens=expert.max_tokens,
+            eb_prompt=cfg.env.kind if cfg.env.kind in ("eb_alfred", "eb_habitat") else None,  # EB's own prompt
         )
     elif expert.kind == "hf":
         from memctrl.experts.hf import HFExpert

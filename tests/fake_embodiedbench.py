@@ -6,19 +6,27 @@ old-gym 4-tuple ``step`` and the info keys, Habitat's 1-tuple ``episode_elapsed_
 ``type(action) == int`` / ``str`` dispatch and its ``assert False`` on an unknown action string; Habitat's
 int-only ``language_skill_set[action]``; ALFRED's per-episode instance actions appended on ``reset``; the 30-step
 and 10-invalid limits; ``_current_episode_num`` (ALFRED plays ``dataset[_current_episode_num]``; Habitat plays the
-habitat iterator's next episode unless ``current_episode`` was set, as ``habitat.Env`` does).
+habitat iterator's next episode unless ``current_episode`` was set, as ``habitat.Env`` does). Habitat's iterator
+orders episodes as habitat-lab v0.3.0's (and EmbodiedBench's ``CustomEpisodeIterator``) does with habitat's
+defaults: ``random.seed(100)``, ``random.shuffle`` of ``dataset.episodes`` in place, then a stable grouping by
+scene; ``habitat.Env`` takes the first episode at construction. The side effects are EmbodiedBench's too: importing
+either env module imports ``embodiedbench.main``, which links ``data`` into the working directory, and
+``EBHabEnv.__init__`` clears Hydra's global state. ``step_failures`` makes the next ``step`` calls raise, as a
+Unity or habitat-sim crash does (after the step counter moved, as in EmbodiedBench).
 
 A task is a goal sequence of action names: an action succeeds iff it is the next goal action or a ``find`` /
-``navigate`` action; progress is the fraction of the goal done. ``install`` puts both modules in ``sys.modules``
-and lays out the files the adapters check (X socket, ALFRED trajectories, Habitat pickles and scene assets).
+``navigate`` action; progress is the fraction of the goal done. ``install`` writes an importable ``embodiedbench`` package
+whose env modules re-export these classes, and lays out the files the adapters check (X socket, ALFRED
+trajectories, Habitat pickles and scene assets).
 """
 
 from __future__ import annotations
 
+import importlib
 import pickle
+import random
 import sys
 import time
-import types
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -52,14 +60,19 @@ HABITAT_ACTIONS = [
     "navigate to the sofa", "navigate to the table 1", "navigate to the refrigerator", "pick up the apple",
     "pick up the bowl", "place at the sofa", "place at the table 1", "open the refrigerator",
 ]  # fmt: skip
+# Per episode of the dataset file: instruction, goal sequence, scene.
 HABITAT_TASKS = [
     ("Move the apple to the sofa.", ["navigate to the table 1", "pick up the apple", "navigate to the sofa",
-                                     "place at the sofa"]),
+                                     "place at the sofa"], "apt_0"),
     ("Bring a bowl to table 1.", ["navigate to the sofa", "pick up the bowl", "navigate to the table 1",
-                                  "place at the table 1"]),
-    ("Pick up the apple.", ["navigate to the table 1", "pick up the apple"]),
-    ("Open the refrigerator.", ["navigate to the refrigerator", "open the refrigerator"]),
+                                  "place at the table 1"], "apt_1"),
+    ("Pick up the apple.", ["navigate to the table 1", "pick up the apple"], "apt_0"),
+    ("Open the refrigerator.", ["navigate to the refrigerator", "open the refrigerator"], "apt_2"),
+    ("Pick up the bowl.", ["navigate to the sofa", "pick up the bowl"], "apt_1"),
+    ("Put the apple on table 1.", ["navigate to the sofa", "pick up the apple", "navigate to the table 1",
+                                   "place at the table 1"], "apt_2"),
 ]  # fmt: skip
+HABITAT_SEED = 100  # habitat's `habitat.seed`, which habitat.Env hands to the episode iterator
 ALFRED_PREFIXES = (
     "find ",
     "pick up ",
@@ -113,6 +126,7 @@ class EBAlfEnv:
         self.episode_language_instruction = ""
         self.language_skill_set = list(ALFRED_GLOBAL_ACTIONS)
         self.step_calls: list = []  # what the adapter handed to step()
+        self.step_failures = 0  # the next step() calls that raise
         self.closed = False
 
     def reset(self):
@@ -135,6 +149,9 @@ class EBAlfEnv:
         assert self._reset, "Reset env before stepping"
         self.step_calls.append(action)
         self._current_step += 1
+        if self.step_failures:
+            self.step_failures -= 1
+            raise TimeoutError("Unity did not answer")
         if type(action) == int:  # noqa: E721 (EBAlfEnv's own dispatch)
             lang_action = self.language_skill_set[action]
         elif type(action) == str:  # noqa: E721
@@ -181,13 +198,28 @@ class EBAlfEnv:
         self.closed = True
 
 
+class _EpisodeIterator:
+    """habitat's ``EpisodeIterator`` with habitat's default options: shuffle in place, then group by scene."""
+
+    def __init__(self, episodes: list, seed: int) -> None:
+        random.seed(seed)
+        random.shuffle(episodes)  # the dataset's own list: EBHabEnv's dataset.episodes is shuffled too
+        scenes: dict[str, int] = {}
+        for episode in episodes:
+            scenes.setdefault(episode.scene_id, len(scenes))
+        self.episodes = sorted(episodes, key=lambda e: scenes[e.scene_id])
+        self._iterator = iter(self.episodes)
+
+    def __next__(self):
+        return next(self._iterator)
+
+
 class _HabitatEnv:
-    """``habitat.Env``'s episode API: ``episodes``, the ``current_episode`` setter, ``reset``."""
+    """``habitat.Env``'s episode API: ``episode_iterator``, the ``current_episode`` setter, ``reset``."""
 
     def __init__(self, episodes: list) -> None:
-        self.episodes = episodes
-        self._iterator = iter(episodes)
-        self._forced = None
+        self.episode_iterator = _EpisodeIterator(episodes, HABITAT_SEED)
+        self.current_episode = next(self.episode_iterator)  # habitat.Env loads its first episode here
 
     @property
     def current_episode(self):
@@ -195,11 +227,13 @@ class _HabitatEnv:
 
     @current_episode.setter
     def current_episode(self, episode) -> None:
-        self._forced = episode  # habitat: `_episode_from_iter_on_reset = False`
+        self._current = episode
+        self._from_iterator_on_reset = False  # habitat: `_episode_from_iter_on_reset = False`
 
     def reset(self):
-        self._current = self._forced if self._forced is not None else next(self._iterator)
-        self._forced = None
+        if self._from_iterator_on_reset:
+            self._current = next(self.episode_iterator)
+        self._from_iterator_on_reset = True
         return self._current
 
 
@@ -211,10 +245,9 @@ class _GymEnv:
         self.number_of_episodes = len(episodes)
 
     def reset(self, return_info=False):
-        episode = self.env.env._env.reset()
-        self.episode = episode
-        obs = {"head_rgb": frame(self.resolution, episode, 0), "debug_info": None}
-        return (obs, {"lang_goal": HABITAT_TASKS[episode][0]}) if return_info else obs
+        self.episode = self.env.env._env.reset().task
+        obs = {"head_rgb": frame(self.resolution, self.episode, 0), "debug_info": None}
+        return (obs, {"lang_goal": HABITAT_TASKS[self.episode][0]}) if return_info else obs
 
 
 class EBHabEnv:
@@ -224,10 +257,14 @@ class EBHabEnv:
 
     def __init__(self, eval_set="train", exp_name="", down_sample_ratio=1.0, start_epi_index=0, resolution=500,
                  recording=True):  # fmt: skip
+        from hydra.core.global_hydra import GlobalHydra
+
+        GlobalHydra.instance().clear()  # EBHabEnv's first line
         assert eval_set in HABITAT_EVAL_SETS
         type(self).instances += 1
         self.eval_set, self.resolution, self.recording = eval_set, resolution, recording
-        episodes = list(range(len(HABITAT_TASKS)))
+        episodes = [SimpleNamespace(episode_id=str(i), scene_id=scene, task=i)
+                    for i, (_, _, scene) in enumerate(HABITAT_TASKS)]  # fmt: skip
         self.dataset = SimpleNamespace(episodes=episodes)
         self.env = _GymEnv(episodes)
         self.env.resolution = resolution
@@ -243,8 +280,9 @@ class EBHabEnv:
         self._max_invalid_actions = 10
         self.episode_language_instruction = ""
         self.language_skill_set = list(HABITAT_ACTIONS)
-        self.played: list[tuple[int, int]] = []  # (episode_data index, episode habitat played)
+        self.played: list[int] = []  # the dataset index of every episode habitat played
         self.step_calls: list = []
+        self.step_failures = 0
         self.closed = False
 
     def reset(self, **kwargs):
@@ -252,7 +290,7 @@ class EBHabEnv:
         obs, info = self.env.reset(return_info=True)
         self.episode_language_instruction = info["lang_goal"]
         self.episode_data = self.dataset.episodes[self._current_episode_num]
-        self.played.append((self.episode_data, self.env.episode))
+        self.played.append(self.env.episode)
         self._task = _Task(HABITAT_TASKS[self.env.episode][1])
         self._current_step = 0
         self._cur_invalid_actions = 0
@@ -265,6 +303,9 @@ class EBHabEnv:
         assert self._reset, "Reset env before stepping"
         self.step_calls.append(action)
         self._current_step += 1
+        if self.step_failures:
+            self.step_failures -= 1
+            raise RuntimeError("habitat-sim: EGL context lost")
         name = self.language_skill_set[action]  # a str raises TypeError, as in EBHabEnv
         before = self._task.done
         invalid = not self._task.execute(name)
@@ -300,40 +341,59 @@ class EBHabEnv:
         self.closed = True
 
 
+# The modules `install` writes, and what each holds.
+PACKAGE_FILES = {
+    "__init__.py": "",
+    "main.py": (
+        '"""Double of embodiedbench.main: on import it links <package>/envs/eb_habitat/data as ./data, as EB\'s does."""\n'
+        "import os\n\n"
+        "if not os.path.lexists('data'):\n"
+        "    os.symlink(os.path.join(os.path.dirname(__file__), 'envs', 'eb_habitat', 'data'), 'data')\n"
+    ),
+    "envs/__init__.py": "",
+    "envs/eb_alfred/__init__.py": "",
+    "envs/eb_habitat/__init__.py": "",
+    "envs/eb_alfred/EBAlfEnv.py": (
+        "import embodiedbench.main  # noqa: F401 (EBAlfEnv imports its logger from there)\n"
+        "from tests.fake_embodiedbench import ALFRED_EVAL_SETS as ValidEvalSets, EBAlfEnv  # noqa: F401\n\n"
+        "X_DISPLAY = '1'\n"
+    ),
+    "envs/eb_habitat/EBHabEnv.py": (
+        "import embodiedbench.main  # noqa: F401 (EBHabEnv imports its logger from there)\n"
+        "from tests.fake_embodiedbench import HABITAT_EVAL_SETS as ValidEvalSets, EBHabEnv  # noqa: F401\n"
+    ),
+}
+
+
 def install(monkeypatch, root: Path) -> SimpleNamespace:
-    """Put the fake ``embodiedbench`` modules in ``sys.modules`` and lay out the files the adapters check.
+    """Write the fake ``embodiedbench`` package under ``root``, put it first on ``sys.path``, lay out the files
+    the adapters check; ``sys.modules`` forgets every ``embodiedbench`` module after the test.
 
     ``root`` gets ``embodiedbench/envs/eb_alfred/data/json_2.1.0/``, ``embodiedbench/envs/eb_habitat/datasets/
-    <subset>.pickle``, ``tmp/.X11-unix/X1`` (pass ``root / "tmp"`` as the adapter's ``X_TMP_DIR``) and
-    ``data/replica_cad/`` (chdir to ``root`` for Habitat's scene assets).
+    <subset>.pickle``, ``embodiedbench/envs/eb_habitat/data/replica_cad/`` and ``tmp/.X11-unix/X1`` (pass
+    ``root / "tmp"`` as the adapter's ``X_TMP_DIR``).
     """
-    package = root / "embodiedbench" / "envs"
+    source = root / "embodiedbench"
+    for name, text in PACKAGE_FILES.items():
+        (source / name).parent.mkdir(parents=True, exist_ok=True)
+        (source / name).write_text(text)
+    package = source / "envs"
     (package / "eb_alfred" / "data" / "json_2.1.0").mkdir(parents=True)
     (package / "eb_habitat" / "datasets").mkdir(parents=True)
     for subset in HABITAT_EVAL_SETS:
         (package / "eb_habitat" / "datasets" / f"{subset}.pickle").write_bytes(pickle.dumps({"episodes": []}))
+    (package / "eb_habitat" / "data" / "replica_cad").mkdir(parents=True)
     (root / "tmp" / ".X11-unix").mkdir(parents=True)
     (root / "tmp" / ".X11-unix" / "X1").touch()
-    (root / "data" / "replica_cad").mkdir(parents=True)
-
-    def module(name: str, file: Path | None = None, **attrs) -> types.ModuleType:
-        mod = types.ModuleType(name)
-        mod.__file__ = str(file) if file else None
-        mod.__dict__.update(attrs)
-        monkeypatch.setitem(sys.modules, name, mod)
-        return mod
-
-    module("embodiedbench")
-    module("embodiedbench.envs")
-    module("embodiedbench.envs.eb_alfred")
-    module("embodiedbench.envs.eb_habitat")
-    alfred = module(
-        "embodiedbench.envs.eb_alfred.EBAlfEnv", package / "eb_alfred" / "EBAlfEnv.py",
-        EBAlfEnv=EBAlfEnv, ValidEvalSets=ALFRED_EVAL_SETS, X_DISPLAY="1",
-    )  # fmt: skip
-    habitat = module(
-        "embodiedbench.envs.eb_habitat.EBHabEnv", package / "eb_habitat" / "EBHabEnv.py",
-        EBHabEnv=EBHabEnv, ValidEvalSets=HABITAT_EVAL_SETS,
-    )  # fmt: skip
+    for name in [m for m in sys.modules if m.split(".")[0] == "embodiedbench"]:
+        monkeypatch.delitem(sys.modules, name)
+    modules = ["embodiedbench", "embodiedbench.main", "embodiedbench.envs", "embodiedbench.envs.eb_alfred",
+               "embodiedbench.envs.eb_habitat", "embodiedbench.envs.eb_alfred.EBAlfEnv",
+               "embodiedbench.envs.eb_habitat.EBHabEnv"]  # fmt: skip
+    for name in modules:  # recorded as absent, so monkeypatch removes what the test imports
+        monkeypatch.setitem(sys.modules, name, None)
+        del sys.modules[name]
+    monkeypatch.syspath_prepend(str(root))
+    importlib.invalidate_caches()
     EBHabEnv.instances = 0
-    return SimpleNamespace(alfred=alfred, habitat=habitat, package=package, x_tmp_dir=root / "tmp")
+    return SimpleNamespace(package=package, x_tmp_dir=root / "tmp")

@@ -1,6 +1,8 @@
 """The EmbodiedBench adapters against the test double of EBAlfEnv / EBHabEnv, and EmbodiedBench's result files.
 
-The real simulators were not run: ``tests/fake_embodiedbench.py`` follows EmbodiedBench's documented contract.
+The real simulators were not run: ``tests/fake_embodiedbench.py`` follows EmbodiedBench's contract at b247936.
+Habitat's episode ``i`` is EmbodiedBench's (the iterator's shuffled order), ``EB_HABITAT_ORDER`` below; the
+fidelity fixes each have their own test in ``tests/test_eb_fidelity.py``.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ INFO_KEYS = {
     "task_success", "task_progress", "last_action_success", "env_feedback", "instruction", "env_step", "action_id",
     "action_description",
 }  # fmt: skip
+# The dataset index of EmbodiedBench's Habitat episode i in the double (habitat's shuffle with seed 100, by scene).
+EB_HABITAT_ORDER = [2, 0, 5, 3, 4, 1]
 RECIPES = sorted((Path(__file__).parents[1] / "configs" / "recipes").glob("eb_*.yaml"))
 
 
@@ -52,13 +56,13 @@ def test_observation_and_info_follow_the_pipeline_contract(eb):
     obs = env.reset(episode_index=0)
     assert obs["head_rgb"].dtype == np.uint8 and obs["head_rgb"].shape == (32, 32, 3)
     assert (obs["description"], obs["env_step"], obs["objects"], obs["carrying"]) == ("", 0, [], None)
-    assert env.episode_language_instruction == "Move the apple to the sofa."
+    assert env.episode_language_instruction == "Pick up the apple."  # EmbodiedBench's first Habitat episode
     assert env.last_observation is obs and env.current_episode_index == 0
     obs, reward, done, info = env.step("navigate to the table 1", reasoning="{}", context=[{"ignored": True}])
     assert INFO_KEYS <= info.keys() and not done
     assert info["episode_elapsed_seconds"] >= 0.0 and isinstance(info["episode_elapsed_seconds"], float)
     assert info["task_success"] == 0.0 and info["action_id"] == 1 and obs["env_step"] == info["env_step"] == 1
-    assert obs["head_rgb"][0, 0, 0] == 10  # the fake's frame for step 1 of episode 0
+    assert obs["head_rgb"][0, 0, 0] == 12  # the fake's frame for step 1 of dataset episode 2
 
 
 def test_alfred_rebuilds_its_action_list_on_every_reset(eb):
@@ -77,7 +81,7 @@ def test_alfred_rebuilds_its_action_list_on_every_reset(eb):
 
 def test_habitat_steps_with_int_ids_only(eb):
     env = EBHabitatAdapter("base")
-    env.reset(episode_index=0)
+    env.reset(episode_index=1)  # "Move the apple to the sofa."
     for action in ["navigate to the table 1", np.int64(3), 2]:
         env.step(action)
     assert env._env.step_calls == [1, 3, 2] and all(type(a) is int for a in env._env.step_calls)
@@ -89,7 +93,7 @@ def test_habitat_steps_with_int_ids_only(eb):
 
 def test_episode_success_ends_the_episode(eb):
     env = EBHabitatAdapter("base")
-    env.reset(episode_index=2)
+    env.reset(episode_index=0)  # "Pick up the apple."
     _, _, done, _ = env.step("navigate to the table 1")
     assert not done
     _, _, done, info = env.step("pick up the apple")
@@ -123,19 +127,18 @@ def test_ten_invalid_actions_end_the_episode_and_invalid_plans_take_no_env_step(
 
 def test_reset_plays_the_requested_episode_and_habitat_seeks_without_rebuilding(eb):
     env = EBHabitatAdapter("base")
-    assert env.number_of_episodes == 4
+    assert env.number_of_episodes == 6
     for index in [2, 0, 3, 3, 1]:
         env.reset(episode_index=index)
-        assert env.episode_language_instruction == fake.HABITAT_TASKS[index][0]
-    # EBHabEnv's episode_data and the episode habitat played agree on every reset.
-    assert env._env.played == [(i, i) for i in [2, 0, 3, 3, 1]] and fake.EBHabEnv.instances == 1
+        assert env.episode_language_instruction == fake.HABITAT_TASKS[EB_HABITAT_ORDER[index]][0]
+    assert env._env.played == [EB_HABITAT_ORDER[i] for i in [2, 0, 3, 3, 1]] and fake.EBHabEnv.instances == 1
+    env.reset(episode_index=4)
     env.reset()
-    env.reset()
-    assert env.current_episode_index == 3
+    assert env.current_episode_index == 5
     env.reset()
     assert env.current_episode_index == 0  # wraps after the last episode
-    with pytest.raises(ValueError, match=r"valid 0\.\.3"):
-        env.reset(episode_index=4)
+    with pytest.raises(ValueError, match=r"valid 0\.\.5"):
+        env.reset(episode_index=6)
 
 
 def test_alfred_episode_options_reach_the_env(eb):
@@ -143,7 +146,7 @@ def test_alfred_episode_options_reach_the_env(eb):
     assert env.number_of_episodes == 2
     env.reset(episode_index=1)
     assert env.episode_language_instruction == "Put an apple in the fridge."
-    assert EBHabitatAdapter("base", down_sample_ratio=0.5).number_of_episodes == 2
+    assert EBHabitatAdapter("base", down_sample_ratio=0.5).number_of_episodes == 3
     assert EBHabitatAdapter("base")._env.recording is False  # no per-step video unless asked for
     with pytest.raises(
         TypeError, match=r"unknown options \['start_epi_index'\]; valid: \['down_sample_ratio'"
@@ -179,7 +182,8 @@ def test_missing_simulator_names_the_setup_step(no_embodiedbench, monkeypatch, t
     module.write_text("import habitat_sim_not_installed_here\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     with pytest.raises(
-        EmbodiedBenchSetupError, match=r"'habitat_sim_not_installed_here'.*conda install habitat-sim"
+        EmbodiedBenchSetupError,
+        match=r"'habitat_sim_not_installed_here'.*Python 3\.9 only.*habitat-sim && pip install -r requirements",
     ):
         EBHabitatAdapter("base")
 
@@ -192,17 +196,21 @@ def test_missing_x_server_names_the_setup_step(eb, tmp_path):
 
 def test_missing_alfred_data_names_the_setup_step(eb):
     (eb.package / "eb_alfred" / "data" / "json_2.1.0").rmdir()
-    with pytest.raises(EmbodiedBenchSetupError, match="huggingface.co/datasets/EmbodiedBench/EB-ALFRED"):
+    with pytest.raises(
+        EmbodiedBenchSetupError, match=r"at commit b247936 they are part of EmbodiedBench's git tree"
+    ):
         EBAlfredAdapter("base")
 
 
-def test_habitat_lfs_pointer_and_missing_scenes_name_the_setup_step(eb, tmp_path):
+def test_habitat_lfs_pointer_and_missing_scenes_name_the_setup_step(eb):
     pickle = eb.package / "eb_habitat" / "datasets" / "long_horizon.pickle"
     pickle.write_text("version https://git-lfs.github.com/spec/v1\noid sha256:0\nsize 1\n")
     with pytest.raises(EmbodiedBenchSetupError, match="Git-LFS pointer.*git lfs pull"):
         EBHabitatAdapter("long_horizon")
-    (tmp_path / "data" / "replica_cad").rmdir()
-    with pytest.raises(EmbodiedBenchSetupError, match="rearrange_task_assets.*ln -s"):
+    (eb.package / "eb_habitat" / "data" / "replica_cad").rmdir()
+    with pytest.raises(
+        EmbodiedBenchSetupError, match=r"rearrange_task_assets.*eb_habitat as the working directory"
+    ):
         EBHabitatAdapter("base")
 
 
@@ -219,7 +227,7 @@ def _play(env, episode_index, actions):
 
 def test_episode_result_has_embodiedbenchs_keys_and_values(eb):
     env = EBHabitatAdapter("base")
-    infos = _play(env, 2, ["", "place at the sofa", "navigate to the table 1", "pick up the apple"])
+    infos = _play(env, 0, ["", "place at the sofa", "navigate to the table 1", "pick up the apple"])
     result = episode_result(infos)
     assert set(EB_RESULT_KEYS) <= result.keys() and "subgoal_reward" in result  # EB-Habitat's extra key
     assert result["task_success"] == 1.0 and result["num_steps"] == 3  # the invalid plan took no env step
@@ -227,7 +235,7 @@ def test_episode_result_has_embodiedbenchs_keys_and_values(eb):
     assert result["planner_steps"] == 4 and result["num_invalid_action_ratio"] == pytest.approx(2 / 3)
     assert result["reward"] == pytest.approx((-1.0 - 0.05 + 5.0 + 5.0) / 4)
     assert result["instruction"] == "Pick up the apple." and result["empty_plan"] == 0
-    assert episode_result(infos, planner_steps=2, planner_output_error=0)["planner_steps"] == 2
+    assert episode_result(infos, planner_steps=2)["planner_steps"] == 2
 
 
 def test_result_files_and_summary_success_rate(eb, tmp_path):
@@ -244,7 +252,8 @@ def test_result_files_and_summary_success_rate(eb, tmp_path):
     summary = summarize_results(results)
     assert summary["success_rate"] == 0.5 and summary["num_episodes"] == 2
     assert summary["task_progress"] == pytest.approx((1.0 + 1 / 5) / 2)
-    assert json.loads((results / "summary.json").read_text()) == summary
+    assert json.loads((results.parent / "memctrl_summary.json").read_text()) == summary
+    assert json.loads((results / "summary.json").read_text()) == {"task_progress": summary["task_progress"]}
     with pytest.raises(ValueError, match="at least one step"):
         episode_result([])
 
@@ -258,7 +267,9 @@ def test_recipe_env_and_expert_blocks_build(eb, recipe, monkeypatch, tmp_path):
         cfg = compose(config_name="default", overrides=[f"+recipes={recipe.stem}"])
     assert cfg.backbone.kind == "hf" and cfg.backbone.model and cfg.output_dir == f"outputs/{recipe.stem}"
     validate_config(cfg)
-    env = make_embodiedbench_env(cfg.env.kind, eval_set=cfg.subsets[0], split="train", resolution=cfg.env.resolution)
+    env = make_embodiedbench_env(
+        cfg.env.kind, eval_set=cfg.subsets[0], split="train", resolution=cfg.env.resolution
+    )
     assert env.reset()["head_rgb"].shape == (cfg.env.resolution, cfg.env.resolution, 3)
     monkeypatch.setenv(cfg.expert.api_key_env, "sk-recipe-test")
     assert isinstance(make_expert(cfg, tmp_path, seed=0).expert, OpenAIExpert)

@@ -5,7 +5,8 @@ observation is the backbone's embedding of O_c (plus its description as non-tens
 b ∈ {0, 1}. Inside ``_step``, for every sub-episode:
 
 1. the agent's response to O_c under the context c = F(C, I) (computed when O_c arrived) is decoded by action
-   name into a; an empty or unreadable plan is an invalid action, handed to the env as such;
+   name into a; an empty or unreadable plan is handed to the env as ``EMPTY_PLAN``, with the raw response as
+   ``reasoning`` (EmbodiedBench adapters end the episode on an empty plan, as EmbodiedBench does);
 2. the embodied env executes a, told what the context holds (BabyAI-EB's memory rule);
 3. ``update_memory`` applies C' = C ∪ {(O_c, a)} iff b = 1;
 4. the reward is ``paper_reward``: R = w_r · r + w_v · 1[a valid] (the paper's R = r + 1[a ∈ A]).
@@ -35,7 +36,7 @@ from memctrl.backbones.decoding import decode_plan
 from memctrl.gates import keep_rule
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
 
-EMPTY_PLAN = ""  # handed to the embodied env when no valid action could be decoded: an invalid action
+EMPTY_PLAN = ""  # handed to the embodied env when no valid action was decoded; the env says what it costs
 
 
 def paper_reward(

@@ -1,10 +1,15 @@
 """``expert.kind: openai``: any OpenAI-compatible chat-completions endpoint as the expert (GPT-4o as in the paper,
 or a local vLLM / lmdeploy server), spoken through the ``openai`` package (``pip install 'memctrl[openai]'``).
 
-Each planner call is one user turn built by ``memctrl.backbones.prompts.action_messages`` (EmbodiedBench's prompt
-shape, with the paper's Important Rules), the image sent as a PNG data URL, and EmbodiedBench's output schema as
-``response_format``. The response is decoded by action name (``decode_plan``); a response that gives no
-executable action makes ``act`` return ``""``, which the env counts as an invalid action.
+Each planner call is one user turn, the image sent as a PNG data URL, and EmbodiedBench's output schema as
+``response_format``. On EB-ALFRED / EB-Habitat (``eb_prompt="eb_alfred"`` / ``"eb_habitat"``) the turn is
+EmbodiedBench's own prompt, ``memctrl.backbones.eb_prompts.eb_action_messages``: its 10 in-context examples, rules
+and guidelines, with the paper's Important Rules; the GPT-4o success rates the paper cites (56.3% EB-ALFRED, 59.0%
+EB-Habitat) were measured with that prompt. EmbodiedBench adds its JSON description to the prompt only for models
+served without a JSON schema, so it is added here only when ``response_format`` is ``None``. Elsewhere (BabyAI-EB)
+the turn is ``memctrl.backbones.prompts.action_messages``. The response is decoded by action name
+(``decode_plan``); a response that gives no executable action makes ``act`` return ``""``, which the env counts
+as an invalid action.
 
 What a run costs and what it leaves behind:
 
@@ -29,11 +34,12 @@ import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from PIL import Image
 
+from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS, eb_action_messages
 from memctrl.backbones.prompts import action_messages
 from memctrl.errors import ConfigError, MemCtrlError, MissingDependencyError
 from memctrl.experts.base import PlanningExpert
@@ -318,17 +324,25 @@ class OpenAIExpert(PlanningExpert):
     """An OpenAI-compatible chat-completions model as the expert; see the module docstring.
 
     Keyword Args:
+        eb_prompt: ``"eb_alfred"`` or ``"eb_habitat"`` prompts with EmbodiedBench's own prompt for that simulator
+            (its examples are picked by the subset of the observation, ``obs["eval_set"]``); ``None`` with
+            MemCtrl's (``prompts.action_messages``).
         base_url, model, cache_dir, api_key_env, max_requests, timeout_s, max_retries, retry_base_delay_s,
-        temperature, max_tokens: as for ``ChatCompletionsClient``.
+        temperature, max_tokens, response_format: as for ``ChatCompletionsClient``.
 
     Examples:
         >>> expert = OpenAIExpert(base_url="https://api.openai.com/v1", model="gpt-4o-2024-08-06",
-        ...                       cache_dir="outputs/expert/cache")  # doctest: +SKIP
+        ...                       cache_dir="outputs/expert/cache", eb_prompt="eb_alfred")  # doctest: +SKIP
         >>> expert.reset(env); action = expert.act(env)  # doctest: +SKIP
     """
 
-    def __init__(self, **client_kwargs: Any) -> None:
+    def __init__(
+        self, *, eb_prompt: Literal["eb_alfred", "eb_habitat"] | None = None, **client_kwargs: Any
+    ) -> None:
+        if eb_prompt is not None and eb_prompt not in EB_PROMPT_ENVS:
+            raise ValueError(f"eb_prompt={eb_prompt!r} is not one of {EB_PROMPT_ENVS} (or None)")
         super().__init__()
+        self.eb_prompt = eb_prompt
         self.client = ChatCompletionsClient(**client_kwargs)
 
     def respond(
@@ -338,5 +352,11 @@ class OpenAIExpert(PlanningExpert):
         history: Sequence[MemoryEntry],
         action_names: Sequence[str],
     ) -> str:
-        messages, images = action_messages(observation, instruction, history, action_names)
+        if self.eb_prompt is None:
+            messages, images = action_messages(observation, instruction, history, action_names)
+        else:
+            messages, images = eb_action_messages(
+                observation, instruction, history, action_names, env=self.eb_prompt,
+                json_template="response_format" not in self.client.generation,
+            )  # fmt: skip
         return self.client.complete(openai_messages(messages, images))
