@@ -6,6 +6,8 @@ observations, contexts and action lists, so both do the same work. The head is t
 timed on a step's worth of ``(B, D)`` embeddings.
 
     python benchmarks/backbone_throughput.py                     # tiny random Qwen2.5-VL on the CPU
+    python benchmarks/backbone_throughput.py --model D/agent --prompt compact --image-side 56 --max-new-tokens 16
+                                                                 # a local checkpoint, e.g. the trained agent
     python benchmarks/backbone_throughput.py --device cuda --dtype bfloat16 --hidden-size 1536 --layers 12 \\
         --heads 12 --vision-hidden-size 512 --vision-layers 8 --image-side 448 --max-new-tokens 64  # see gpu_check.sh
 
@@ -126,6 +128,14 @@ def _sync(backbone: HFBackbone) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--kind", choices=KINDS, default="qwen2_5_vl")
+    parser.add_argument(
+        "--model",
+        default=None,
+        help="a local save_pretrained directory to time instead of a tiny random --kind",
+    )
+    parser.add_argument(
+        "--prompt", choices=("full", "compact"), default="full", help="HFBackbone's prompt style"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float32")
     parser.add_argument("--hidden-size", type=int, default=64)
@@ -161,20 +171,23 @@ def main() -> None:
         parser.error("--batches must include 8 (the headline figure is at B = 8)")
 
     with tempfile.TemporaryDirectory() as directory:
-        build_tiny_model(
-            args.kind, Path(directory) / args.kind, hidden_size=args.hidden_size, num_hidden_layers=args.layers,
-            num_attention_heads=args.heads, vision_hidden_size=args.vision_hidden_size,
-            vision_layers=args.vision_layers, image_side=args.image_side,
-        )  # fmt: skip
+        if args.model is None:
+            build_tiny_model(
+                args.kind, Path(directory) / args.kind, hidden_size=args.hidden_size, num_hidden_layers=args.layers,
+                num_attention_heads=args.heads, vision_hidden_size=args.vision_hidden_size,
+                vision_layers=args.vision_layers, image_side=args.image_side,
+            )  # fmt: skip
         image_size = args.image_side or (56 if args.kind != "gemma3" else 28)
         backbone = HFBackbone(
-            str(Path(directory) / args.kind), dtype=args.dtype, device=args.device,
+            args.model or str(Path(directory) / args.kind), dtype=args.dtype, device=args.device,
             max_new_tokens=args.max_new_tokens, image_size=image_size, attn_implementation=args.attn_implementation,
+            prompt=args.prompt,
         )  # fmt: skip
         params = sum(p.numel() for p in backbone.model.parameters())
         device = torch.cuda.get_device_name() if backbone.model.device.type == "cuda" else "cpu"
+        name = args.model or f"random {args.kind}"
         print(
-            f"model: random {args.kind}, {params / 1e6:.1f} M params, {args.dtype}, on {device}; "
+            f"model: {name}, {params / 1e6:.1f} M params, {args.dtype}, on {device}; "
             f"D = {backbone.embedding_dim}, {len(ACTION_NAMES)} actions, context {args.horizon}, "
             f"max_new_tokens {args.max_new_tokens}, torch threads {torch.get_num_threads()}, "
             f"attention {backbone.model.config._attn_implementation}"

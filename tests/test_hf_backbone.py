@@ -254,9 +254,10 @@ def test_bfloat16_runs_and_returns_float32():
 
 def test_from_config_builds_and_validates():
     cfg = {"kind": "hf", "model": str(tiny_model_dir("qwen2_vl")), "max_new_tokens": 5, "image_size": 56}
-    # The planner's keys share configs/default.yaml's backbone block and are ignored.
-    backbone = HFBackbone.from_config({**cfg, "embedding_dim": 256, "seed": 0, "attn_implementation": None})
+    backbone = HFBackbone.from_config({**cfg, "attn_implementation": None})
     assert backbone.max_new_tokens == 5 and backbone.image_size == 56 and backbone.embedding_dim == 32
+    with pytest.raises(ValueError, match=r"unknown backbone keys \['p_distract'\]"):  # no planner keys in an HF block
+        HFBackbone.from_config({**cfg, "p_distract": 0.06})
     with pytest.raises(ValueError, match=r"unknown backbone keys \['layers'\].*valid:"):
         HFBackbone.from_config({**cfg, "layers": 3})
     with pytest.raises(ValueError, match="kind 'hf' only"):
@@ -325,3 +326,113 @@ def test_text_only_model_names_the_supported_classes(tmp_path):
         ValueError, match=r"'qwen2' model \(Qwen2ForCausalLM\).*Gemma3ForConditionalGeneration"
     ):
         HFBackbone(str(tmp_path))
+
+
+# --- prompt styles and the embedding span ----------------------------------------------------------------------------
+
+
+def test_compact_prompt_is_header_image_memory_then_actions():
+    observation = sample_observation(step=4)
+    context = [
+        entry(0, "navigate to the red ball"),
+        entry(2, "open the grey door", "Last action is invalid."),
+    ]
+    messages, images = prompts.action_messages(
+        observation, INSTRUCTION, context, SAMPLE_ACTIONS, style="compact"
+    )
+    content = messages[0]["content"]
+    assert [item["type"] for item in content] == ["text", "image", "text", "text"]
+    header, memory, tail = content[0]["text"], content[2]["text"], content[3]["text"]
+    assert (
+        header.startswith(prompts.COMPACT_ROLE)
+        and "Step 4." in header
+        and observation["description"] in header
+    )
+    assert (
+        "Step 2: You see a red ball" in memory
+        and "Action: open the grey door. Last action is invalid." in memory
+    )
+    assert "Actions: turn left, turn right, navigate to the red ball" in tail and "executable_plan: [" in tail
+    assert decode_plan(prompts.compact_answer("pick up the red ball"), SAMPLE_ACTIONS) == [
+        "pick up the red ball"
+    ]
+    embed, _ = prompts.embed_messages(observation, INSTRUCTION, style="compact")
+    assert embed[0]["content"] == content[:2]  # header and image first: the observation span is (O_c, I) only
+    assert len(images) == 1
+
+
+def test_memory_first_moves_only_the_memory():
+    observation, context = sample_observation(), [entry(0), entry(1)]
+    plain, _ = prompts.action_messages(observation, INSTRUCTION, context, SAMPLE_ACTIONS)
+    first, _ = prompts.action_messages(observation, INSTRUCTION, context, SAMPLE_ACTIONS, memory_first=True)
+    assert first[0]["content"][:2] == plain[0]["content"][:2]
+    assert first[0]["content"][2]["text"] == prompts.memory_block(context)
+    assert prompts.render_context(context) not in first[0]["content"][3]["text"]
+    assert (
+        prompts.embed_messages(observation, INSTRUCTION, context)[0][0]["content"] == first[0]["content"][:3]
+    )
+
+
+@pytest.mark.parametrize("style", prompts.PROMPT_STYLES)
+def test_context_span_reads_the_memory_and_observation_span_does_not(style):
+    directory = str(tiny_model_dir("qwen2_5_vl"))
+    observations, instructions, contexts, names = batch()
+    other = [[entry(5, "turn right")], [entry(3), entry(4)], []]
+    embeddings = {}
+    for span in ("observation", "context"):
+        backbone = HFBackbone(directory, max_new_tokens=2, image_size=56, prompt=style, embedding_span=span)
+        assert backbone.embeds_context == (span == "context")
+        _, first = backbone.act_and_embed(observations, instructions, contexts, names)
+        _, second = backbone.act_and_embed(observations, instructions, other, names)
+        # embed() prefills only the span and gives the same embedding as the acting prompt's prefill.
+        torch.testing.assert_close(
+            backbone.embed_batch(observations, instructions, contexts), first, atol=1e-5, rtol=1e-4
+        )
+        embeddings[span] = (first, second)
+    torch.testing.assert_close(*embeddings["observation"], atol=1e-5, rtol=1e-4)
+    assert all(not torch.allclose(a, b, atol=1e-4) for a, b in zip(*embeddings["context"], strict=True))
+
+
+@pytest.mark.parametrize(
+    ("style", "span"), [("compact", "observation"), ("compact", "context"), ("full", "context")]
+)
+def test_one_prefill_per_step_for_every_style_and_span(style, span):
+    backbone = HFBackbone(
+        str(tiny_model_dir("qwen2_5_vl")), max_new_tokens=MAX_NEW_TOKENS, image_size=56, prompt=style,
+        embedding_span=span,
+    )  # fmt: skip
+    observations, instructions, contexts, names = batch()
+    chats = [
+        prompts.action_messages(*args, style=style, memory_first=span == "context")
+        for args in zip(observations, instructions, contexts, names, strict=True)
+    ]
+    prompt_len = backbone._encode(chats)["input_ids"].shape[1]
+    text_calls = CallCounter(backbone.model.model.language_model)
+    vision_calls = CallCounter(backbone.model.model.visual)
+    try:
+        backbone.act_and_embed(observations, instructions, contexts, names)
+    finally:
+        text_calls.handle.remove()
+        vision_calls.handle.remove()
+    assert text_calls.lengths[0] == prompt_len and set(text_calls.lengths[1:]) <= {1}
+    assert len(vision_calls.lengths) == 1
+
+
+def test_prompt_options_from_config_and_bad_values():
+    cfg = {"kind": "hf", "model": str(tiny_model_dir("qwen2_vl")), "image_size": 56}
+    backbone = HFBackbone.from_config(
+        {**cfg, "prompt": "compact", "describe_observation": False, "embedding_span": "context"}
+    )
+    assert (backbone.prompt, backbone.describe_observation, backbone.embedding_span) == (
+        "compact",
+        False,
+        "context",
+    )
+    with pytest.raises(ValueError, match=r"prompt 'short' is not supported; valid: \('full', 'compact', 'eb_alfred', 'eb_habitat'\)"):
+        HFBackbone.from_config({**cfg, "prompt": "short"})
+    with pytest.raises(
+        ValueError, match=r"embedding_span 'memory' is not supported; valid: \('observation', 'context'\)"
+    ):
+        HFBackbone.from_config({**cfg, "embedding_span": "memory"})
+    with pytest.raises(ValueError, match="context_images needs prompt='full'"):
+        HFBackbone.from_config({**cfg, "prompt": "compact", "context_images": 1})

@@ -12,3 +12,7 @@ pooling: last                         # last | mean
 max_new_tokens: 256                   # tokens per response
 image_size: 224                       # px, observations are resized to this square before the processor
 context_images: 0                     # images of the last k kept observations added to the prompt
+prompt: full                          # full (EmbodiedBench's prompt) | compact (a short one, for small agents)
+describe_observation: true            # put the observation's text description in the prompt (false: image only)
+embedding_span: observation           # observation: μ's embedding pools (O_c, I), as in the paper | context: up
+                                      # to the end of the memory context too, so μ can tell what is kept

@@ -11,10 +11,20 @@ bidirectional attention over image tokens): the two calls produce exactly the to
 (tested). Only the first call returns hidden states, so decode steps keep none.
 
 The embedding pools the hidden states at ``embedding_layer`` (HF's ``hidden_states`` index: 0 is the input
-embeddings, -1 the final normed layer) over the prompt up to the end of the current image's tokens: the chat
-template's opening, the instruction, the observation's description and the image (prompts.py puts these first).
-Causal attention makes that span independent of the action list and the memory, so ``embed`` (which prefills only
-that span) and ``act_and_embed`` give the same embedding for the same ``(O_c, I)``.
+embeddings, -1 the final normed layer) over a span that starts at the prompt's first token. ``embedding_span``:
+
+* ``"observation"`` (the paper's): up to the end of the current image's tokens: the chat template's opening, the
+  instruction, the observation's description and the image (prompts.py puts these first). Causal attention makes
+  that span independent of the action list and the memory, so ``embed`` (which prefills only that span) and
+  ``act_and_embed`` give the same embedding for the same ``(O_c, I)``.
+* ``"context"``: up to the end of the memory block, which the prompt then places right after the current image
+  (the compact prompt always does; the full one moves it there, ``prompts.action_messages(memory_first=True)``),
+  so μ reads ``(O_c, I, c)`` and can tell what is already kept. The span's end is found by tokenizing the
+  templated prompt up to the memory's last character (a second tokenization, no second forward).
+
+``prompt`` picks the prompt style (prompts.py: ``"full"``, EmbodiedBench's; ``"compact"``, a short one for small
+models) and ``describe_observation=False`` leaves the current observation's text description out, so the agent
+has only the image for what it sees now.
 
 Decoding is greedy (EmbodiedBench runs local models at temperature 0), so batched and one-at-a-time calls give
 the same responses up to floating-point ties.
@@ -40,6 +50,7 @@ from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_
 
 from memctrl.backbones import attention, prompts
 from memctrl.backbones.decoding import parse_yes_no
+from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS, eb_action_messages
 from memctrl.memory import MemoryEntry
 
 DTYPES: dict[str, torch.dtype | str] = {
@@ -49,6 +60,7 @@ DTYPES: dict[str, torch.dtype | str] = {
     "float16": torch.float16,
 }
 POOLINGS = ("last", "mean")
+EMBEDDING_SPANS = ("observation", "context")
 # The constructor's keyword arguments, i.e. the keys a ``backbone:`` block may set for kind "hf".
 HF_KEYS = (
     "model",
@@ -61,15 +73,11 @@ HF_KEYS = (
     "max_new_tokens",
     "context_images",
     "image_size",
+    "prompt",
+    "describe_observation",
+    "embedding_span",
 )
-PLANNER_KEYS = (
-    "embedding_dim",
-    "p_random_action",
-    "p_hallucinate",
-    "p_distract",
-    "embed_action",
-    "seed",
-)  # D comes from the model here
+PROMPTS = (*prompts.PROMPT_STYLES, *EB_PROMPT_ENVS)
 KEEP_MAX_NEW_TOKENS = 8  # the μ_Simple answer is one word; a chat model may add a period or "Yes, because"
 
 
@@ -92,6 +100,13 @@ class HFBackbone:
         context_images: also show the images of the last k kept observations; 0 shows none.
         image_size: observations' ``head_rgb`` (any size) are resized to ``image_size × image_size`` pixels before
             the processor sees them.
+        prompt: ``"full"`` (EmbodiedBench's prompt shape), ``"compact"`` (a short one, ``prompts.compact_messages``)
+            or ``"eb_alfred"`` / ``"eb_habitat"`` (EmbodiedBench's own text for that simulator, with its in-context
+            examples: ``eb_prompts.eb_action_messages``).
+        describe_observation: put the current observation's text description in the prompt; ``False`` leaves
+            only its image.
+        embedding_span: ``"observation"`` pools up to the current image (``(O_c, I)``, the paper's), ``"context"``
+            up to the end of the memory (``(O_c, I, c)``); both from the one prefill.
 
     Examples:
         >>> backbone = HFBackbone("/models/Qwen2.5-VL-7B-Instruct", dtype="bfloat16", device="cuda")  # doctest: +SKIP
@@ -113,6 +128,9 @@ class HFBackbone:
         max_new_tokens: int = 512,
         context_images: int = 0,
         image_size: int = 448,
+        prompt: Literal["full", "compact"] = "full",
+        describe_observation: bool = True,
+        embedding_span: Literal["observation", "context"] = "observation",
     ) -> None:
         if dtype not in DTYPES:
             raise ValueError(f"dtype {dtype!r} is not supported; valid: {sorted(DTYPES)}")
@@ -124,6 +142,14 @@ class HFBackbone:
         ):
             if value < least:
                 raise ValueError(f"{name} must be >= {least}, got {value}")
+        if prompt not in PROMPTS:
+            raise ValueError(f"prompt {prompt!r} is not supported; valid: {PROMPTS}")
+        if prompt in EB_PROMPT_ENVS and embedding_span != "observation":
+            raise ValueError(f"prompt={prompt!r} keeps EmbodiedBench's layout: it needs embedding_span='observation'")
+        if embedding_span not in EMBEDDING_SPANS:
+            raise ValueError(f"embedding_span {embedding_span!r} is not supported; valid: {EMBEDDING_SPANS}")
+        if prompt == "compact" and context_images:
+            raise ValueError("context_images needs prompt='full'; the compact prompt shows no context images")
         if image_size < 1:
             raise ValueError(f"image_size must be a positive number of pixels, got {image_size}")
         # transformers' attention functions, with attention.py's sdpa_unpadded among them
@@ -138,12 +164,18 @@ class HFBackbone:
         self.max_new_tokens = max_new_tokens
         self.context_images = context_images
         self.image_size = image_size
+        self.prompt = prompt
+        # EmbodiedBench's prompts start as the full prompt does: the same header and image, so the same span.
+        self._style = "full" if prompt in EB_PROMPT_ENVS else prompt
+        self.prompt_tokens = 0  # prompt tokens prefilled so far (padding excluded): what memory costs in compute
+        self.describe_observation = describe_observation
+        self.embedding_span = embedding_span
 
         config = _load_config(model, trust_remote_code)
         _check_image_text_to_text(model, config, trust_remote_code)
         text_config = config.get_text_config()
         self.embedding_dim: int = text_config.hidden_size
-        self.embeds_context = False  # μ reads the pooled prompt prefix, which precedes the context
+        self.embeds_context = embedding_span == "context"  # else the pooled prefix precedes the context
         self.embeds_action = False  # ... and the response
         num_states = text_config.num_hidden_layers + 1
         if not -num_states <= embedding_layer < num_states:
@@ -184,10 +216,10 @@ class HFBackbone:
     def from_config(cls, cfg: Mapping[str, Any]) -> HFBackbone:
         """Build from a ``backbone:`` config block (a dict or an OmegaConf node).
 
-        ``kind`` may be present and must be ``"hf"``. The planner's keys (:data:`PLANNER_KEYS`), which share the
-        block in ``configs/default.yaml``, are ignored; any other key must be a constructor argument.
+        ``kind`` may be present and must be ``"hf"``; every other key must be a constructor argument
+        (``configs/backbone/hf.yaml`` holds each of them).
         """
-        params = {key: value for key, value in dict(cfg).items() if key not in PLANNER_KEYS}
+        params = dict(cfg)
         kind = params.pop("kind", "hf")
         if kind != "hf":
             raise ValueError(f"HFBackbone.from_config got backbone.kind={kind!r}; it builds kind 'hf' only")
@@ -209,17 +241,28 @@ class HFBackbone:
         action: str | None = None,
     ) -> torch.Tensor:
         """The ``(D,)`` embedding of one observation under one instruction (one prefill, no generation). It is
-        pooled over the prompt's prefix (header and current image), which precedes the context and the response,
-        so neither ``context`` nor ``action`` changes it (``embeds_context`` and ``embeds_action`` are false)."""
-        return self.embed_batch([observation], [instruction])[0]
+        pooled over the prompt's prefix (header and current image, plus the memory with
+        ``embedding_span="context"``), which precedes the response, so ``action`` never changes it and
+        ``context`` only with ``embedding_span="context"`` (``embeds_context``)."""
+        return self.embed_batch([observation], [instruction], [context])[0]
 
     def embed_batch(
-        self, observations: Sequence[dict[str, Any]], instructions: Sequence[str]
+        self,
+        observations: Sequence[dict[str, Any]],
+        instructions: Sequence[str],
+        contexts: Sequence[Sequence[MemoryEntry]] | None = None,
     ) -> torch.Tensor:
-        """``(B, D)`` embeddings, equal to those ``act_and_embed`` gives for the same observations and instructions."""
+        """``(B, D)`` embeddings, equal to those ``act_and_embed`` gives for the same observations and
+        instructions (and contexts, which only ``embedding_span="context"`` reads)."""
+        if contexts is None:
+            contexts = [()] * len(observations)
         chats = [
-            prompts.embed_messages(obs, instr) for obs, instr in zip(observations, instructions, strict=True)
-        ]
+            prompts.embed_messages(
+                obs, instr, list(ctx) if self.embeds_context else None, style=self._style,
+                describe_observation=self.describe_observation,
+            )
+            for obs, instr, ctx in zip(observations, instructions, contexts, strict=True)
+        ]  # fmt: skip
         return self._run(chats, max_new_tokens=0)[1]
 
     def act(
@@ -252,10 +295,17 @@ class HFBackbone:
                 f"batch sizes differ: {len(observations)} observations, {len(instructions)} instructions, "
                 f"{len(contexts)} contexts, {len(action_names)} action lists"
             )
-        chats = [
-            prompts.action_messages(obs, instr, ctx, names, context_images=self.context_images)
-            for obs, instr, ctx, names in zip(observations, instructions, contexts, action_names, strict=True)
-        ]
+        rows = zip(observations, instructions, contexts, action_names, strict=True)
+        if self.prompt in EB_PROMPT_ENVS:
+            chats = [eb_action_messages(obs, instr, ctx, names, env=self.prompt, context_images=self.context_images)
+                     for obs, instr, ctx, names in rows]  # fmt: skip
+        else:
+            chats = [
+                prompts.action_messages(obs, instr, ctx, names, context_images=self.context_images, style=self.prompt,
+                                        describe_observation=self.describe_observation,
+                                        memory_first=self.embeds_context)  # fmt: skip
+                for obs, instr, ctx, names in rows
+            ]
         return self._run(chats, max_new_tokens=self.max_new_tokens)
 
     def should_keep(
@@ -276,10 +326,12 @@ class HFBackbone:
         ``none`` gate, not to ``complete``.
         """
         chats = [
-            prompts.keep_messages(obs, instr, ctx)
+            prompts.keep_messages(
+                obs, instr, ctx, style=self._style, describe_observation=self.describe_observation
+            )
             for obs, instr, ctx in zip(observations, instructions, contexts, strict=True)
         ]
-        texts, _ = self._run(chats, max_new_tokens=KEEP_MAX_NEW_TOKENS)
+        texts, _ = self._run(chats, max_new_tokens=KEEP_MAX_NEW_TOKENS, pool=False)
         return [parse_yes_no(text) is True for text in texts]
 
     def reseed(self, seed: int) -> None:
@@ -287,9 +339,15 @@ class HFBackbone:
 
     # --- one prefill, then generation from its cache -----------------------------------------------------------
 
-    def _run(self, chats: list[prompts.ChatPrompt], max_new_tokens: int) -> tuple[list[str], torch.Tensor]:
-        """Responses of up to ``max_new_tokens`` tokens (0: none) and the ``(B, D)`` embeddings."""
-        inputs = self._encode(chats)
+    def _run(
+        self, chats: list[prompts.ChatPrompt], max_new_tokens: int, *, pool: bool = True
+    ) -> tuple[list[str], torch.Tensor]:
+        """Responses of up to ``max_new_tokens`` tokens (0: none) and the ``(B, D)`` embeddings (``pool=False``:
+        the keep question, whose span the embedding span does not describe, pools the current image)."""
+        texts = self._template(chats)
+        inputs = self._encode(chats, texts)
+        self.prompt_tokens += int(inputs["attention_mask"].sum())
+        ends = self._context_ends(chats, texts, inputs) if pool and self.embeds_context else None
         prompt_len = inputs["input_ids"].shape[1]
         with torch.inference_mode():
             prefill = self.model.generate(
@@ -297,7 +355,7 @@ class HFBackbone:
             )
             # (B, L, D): the prompt's hidden states at embedding_layer, from the one prefill forward.
             hidden = prefill.hidden_states[0][self.embedding_layer]
-            pooled = self._pool(hidden, inputs["input_ids"], inputs["attention_mask"])  # (B, D)
+            pooled = self._pool(hidden, inputs["input_ids"], inputs["attention_mask"], ends)  # (B, D)
             sequences, cache = prefill.sequences, prefill.cache  # (B, L + 1): the prompt and token 1
             del prefill, hidden  # free the (B, L, D) hidden states before decoding
             tokens = sequences[:, prompt_len:]  # (B, 1)
@@ -314,11 +372,16 @@ class HFBackbone:
         # Cloned outside inference mode: callers store it and feed it to the head under autograd.
         return texts, pooled.to(device="cpu", dtype=torch.float32).clone()
 
-    def _encode(self, chats: list[prompts.ChatPrompt]) -> dict[str, torch.Tensor]:
-        texts = [
+    def _template(self, chats: list[prompts.ChatPrompt]) -> list[str]:
+        return [
             self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
             for messages, _ in chats
         ]
+
+    def _encode(
+        self, chats: list[prompts.ChatPrompt], texts: list[str] | None = None
+    ) -> dict[str, torch.Tensor]:
+        texts = self._template(chats) if texts is None else texts
         images = [[self._image(array) for array in arrays] for _, arrays in chats]
         # The chat template already holds the BOS/special tokens (Gemma's tokenizer would add a second BOS).
         batch = self.processor(
@@ -327,14 +390,33 @@ class HFBackbone:
         device, dtype = self.model.device, self.model.dtype
         return {k: v.to(device, dtype) if v.is_floating_point() else v.to(device) for k, v in batch.items()}
 
+    def _context_ends(
+        self, chats: list[prompts.ChatPrompt], texts: list[str], inputs: dict[str, torch.Tensor]
+    ) -> torch.Tensor:
+        """``(B,)`` positions, in the left-padded batch, of the token holding each memory block's last character.
+
+        The templated prompt is cut after the memory block (the text item right after the current image) and that
+        prefix tokenized with the current image: its length, shifted by the row's left padding, is the position.
+        """
+        prefixes = []
+        for (messages, _), text in zip(chats, texts, strict=True):
+            memory = messages[0]["content"][2]["text"].strip()
+            cut = text.find(memory)
+            if cut < 0:
+                raise RuntimeError(
+                    "the chat template dropped the memory block; embedding_span='context' needs it"
+                )
+            prefixes.append(text[: cut + len(memory)])
+        images = [[self._image(arrays[0])] for _, arrays in chats]
+        prefix = self.processor(
+            text=prefixes, images=images, padding=True, add_special_tokens=False, return_tensors="pt"
+        )
+        mask = inputs["attention_mask"]
+        padding = mask.shape[1] - mask.sum(dim=1)  # (B,)
+        return (padding + prefix["attention_mask"].sum(dim=1).to(mask.device) - 1).to(mask.device)
+
     def _image(self, array: np.ndarray) -> Image.Image:
-        array = np.asarray(array)
-        if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
-            raise ValueError(
-                f"observation['head_rgb'] must be a uint8 H×W×3 array, got {array.dtype} {array.shape} "
-                f"(the hf backbone sees pixels: render the env, e.g. env.render=true)"
-            )
-        return Image.fromarray(array).resize((self.image_size, self.image_size), Image.Resampling.BILINEAR)
+        return resize_image(array, self.image_size)
 
     def _generation_config(self, max_new_tokens: int, *, prefill: bool = False) -> GenerationConfig:
         # Pure greedy: neutral sampling knobs (so the hub's temperature / top_p / repetition_penalty do not apply).
@@ -354,19 +436,25 @@ class HFBackbone:
         )
 
     def _pool(
-        self, hidden: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor
+        self,
+        hidden: torch.Tensor,
+        input_ids: torch.Tensor,
+        attention_mask: torch.Tensor,
+        end: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Pool ``(B, L, D)`` hidden states over each row's span: first real token .. last current-image token."""
+        """Pool ``(B, L, D)`` hidden states over each row's span: first real token .. ``end`` (``(B,)``; ``None``:
+        the last current-image token)."""
         positions = torch.arange(input_ids.shape[1], device=input_ids.device)  # (L,)
         is_image = input_ids == self.image_token_id  # (B, L)
         if not is_image.any(dim=1).all():
             raise RuntimeError(
                 f"a prompt holds no image token (id {self.image_token_id}); the processor dropped it"
             )
-        first_image = is_image.int().argmax(dim=1, keepdim=True)  # (B, 1)
-        # The current image's run ends where the first non-image token after its start is.
-        after = (positions >= first_image) & ~is_image
-        end = torch.where(after.any(dim=1), after.int().argmax(dim=1) - 1, input_ids.shape[1] - 1)  # (B,)
+        if end is None:
+            first_image = is_image.int().argmax(dim=1, keepdim=True)  # (B, 1)
+            # The current image's run ends where the first non-image token after its start is.
+            after = (positions >= first_image) & ~is_image
+            end = torch.where(after.any(dim=1), after.int().argmax(dim=1) - 1, input_ids.shape[1] - 1)  # (B,)
         if self.pooling == "last":
             return hidden[torch.arange(hidden.shape[0], device=hidden.device), end]
         span = (attention_mask.bool() & (positions <= end[:, None])).unsqueeze(-1)  # (B, L, 1)
@@ -379,6 +467,17 @@ class HFBackbone:
         ends = torch.isin(row, torch.tensor(self._eos_ids, device=row.device)).nonzero()
         row = row[: int(ends[0])] if len(ends) else row
         return self.processor.tokenizer.decode(row, skip_special_tokens=True)
+
+
+def resize_image(array: np.ndarray, size: int) -> Image.Image:
+    """An observation's ``head_rgb`` as the ``size × size`` PIL image the processor is given (bilinear)."""
+    array = np.asarray(array)
+    if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
+        raise ValueError(
+            f"observation['head_rgb'] must be a uint8 H×W×3 array, got {array.dtype} {array.shape} "
+            f"(the hf backbone sees pixels: render the env, e.g. env.render=true)"
+        )
+    return Image.fromarray(array).resize((size, size), Image.Resampling.BILINEAR)
 
 
 def _load_config(model: str, trust_remote_code: bool):

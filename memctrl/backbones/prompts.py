@@ -1,6 +1,6 @@
 """Prompts for a frozen MLLM agent, in EmbodiedBench's shape with the paper's changes.
 
-EmbodiedBench's ``VLMPlanner`` (notes/embodiedbench.md §5) sends one user turn per planner call: a system prompt
+EmbodiedBench's ``VLMPlanner`` (``planner/vlm_planner.py`` at b247936) sends one user turn per planner call: a system prompt
 (who the robot is, what each skill does and when it is valid, the numbered action list ``action id i: <name>``,
 guidelines), the instruction, the action history (``Step i, action id k, <name>, env feedback: ...``) and a request
 for its JSON (``visual_state_description``, ``reasoning_and_reflection``, ``language_plan``, ``executable_plan``).
@@ -20,6 +20,17 @@ up to the end of the current image therefore depend on ``(O_c, I)`` only, so the
 (pooled over that span, see ``memctrl.backbones.hf``) is the same whether it comes from the acting prompt or
 from :func:`embed_messages`, and the image's special tokens make that span tokenize identically in both.
 
+Two prompt styles (``HFBackbone(prompt=...)``): ``"full"`` is the EmbodiedBench-shaped prompt above; ``"compact"``
+(:data:`COMPACT_ROLE`) is a short one any model can use, sized for small agents trained here (``memctrl.agent``):
+a role line, the instruction, the step number and the observation's description, the current image, the memory as
+a history (:func:`render_history`), the action names and a one-line answer format (``executable_plan: [<action
+name>]``, which ``decode_plan`` decodes by name). It keeps the header-and-image-first layout, and it places the
+memory right after the image. The full prompt does that only with ``memory_first=True`` (``HFBackbone``'s
+``embedding_span="context"``, whose embedding pools up to the end of the memory block, so it reads
+``(O_c, I, c)`` and still nothing that follows). ``describe_observation=False`` leaves the current observation's
+description out of the header (the context's entries keep theirs: they are the memory's only record of what was
+seen), so the agent must read the current view from the image.
+
 Every function here is pure: messages use ``{"type": "image"}`` placeholders and the images (uint8 ``H×W×3``
 arrays, in placeholder order) are returned next to them for the processor.
 """
@@ -35,6 +46,10 @@ from memctrl.memory import MemoryEntry
 
 # A chat (list of messages with image placeholders) and its images, in placeholder order.
 ChatPrompt = tuple[list[dict[str, Any]], list[np.ndarray]]
+
+PROMPT_STYLES = ("full", "compact")
+COMPACT_ROLE = "You are a robot in a house of rooms. Choose the next action for the instruction."
+COMPACT_ANSWER = "executable_plan: [{action}]"  # decode_plan reads the bracketed name
 
 ROLE = (
     "## You are a robot operating in a home. Given a task, you must accomplish the task using a defined set of "
@@ -150,13 +165,96 @@ def render_context(context: Sequence[MemoryEntry]) -> str:
     return "\n".join(lines)
 
 
-def observation_header(observation: dict[str, Any], instruction: str) -> str:
-    """The text before the current image: the instruction and the current observation's description."""
+def observation_header(
+    observation: dict[str, Any], instruction: str, *, style: str = "full", describe_observation: bool = True
+) -> str:
+    """The text before the current image: the instruction and the current observation's description.
+
+    ``"compact"`` opens with :data:`COMPACT_ROLE` and gives the step number (``observation["env_step"]``), which
+    the full prompt leaves to the memory's step labels.
+    """
+    _check_style(style)
+    description = observation.get("description") if describe_observation else None
+    if style == "compact":
+        text = f"{COMPACT_ROLE}\nInstruction: {instruction.rstrip('.')}."
+        if "env_step" in observation:
+            text += f"\nStep {observation['env_step']}."
+        if description:
+            text += f"\nObservation: {description}"
+        return text + "\nView:"
     text = f"## Human instruction: {instruction.rstrip('.')}."
-    description = observation.get("description")
     if description:
         text += f"\n## Current observation: {description}"
     return text + "\n## Current view:"
+
+
+def render_history(context: Sequence[MemoryEntry]) -> str:
+    """The compact style's memory: one line per kept step, oldest first,
+    ``Step {step}: {description} Action: {action}. {feedback}``."""
+    lines = []
+    for entry in context:
+        description = entry.observation.get("description")
+        seen = f" {description}" if description else ""
+        lines.append(f"Step {entry.step}:{seen} Action: {entry.action}. {entry.feedback}")
+    return "\n".join(lines)
+
+
+def memory_block(context: Sequence[MemoryEntry], style: str = "full") -> str:
+    """The memory as the text item that follows the current image in the compact prompt (and in the full one with
+    ``memory_first``); it is never empty, so an empty memory is stated, not left out. It ends with a newline and
+    the text after it starts with a word: byte-level BPE then splits the prompt at the memory's end the same way
+    whatever follows, so a span ending there tokenizes alike in the acting and the embedding prompt."""
+    _check_style(style)
+    if style == "compact":
+        return (
+            "\nMemory (oldest first):\n" + render_history(context) if context else "\nMemory: empty."
+        ) + "\n"
+    if not context:
+        return "\n\n## Your memory: empty.\n"
+    return (
+        "\n\n## Your memory (the steps you chose to remember, oldest first):\n"
+        + render_context(context)
+        + "\n"
+    )
+
+
+def compact_messages(
+    observation: dict[str, Any],
+    instruction: str,
+    context: Sequence[MemoryEntry],
+    action_names: Sequence[str],
+    *,
+    describe_observation: bool = True,
+) -> ChatPrompt:
+    """The compact acting prompt: ``[header, current image, memory, actions, answer format, restated task]``.
+
+    The instruction and the current observation's description are restated last, right before the answer: the
+    header must come first (the embedding span), but a small model trained from scratch finds what sits a fixed
+    distance before its answer long before it learns to look things up hundreds of tokens back (with rotary
+    positions, attending "k tokens back" is one head; finding "the tokens after 'Instruction:'" needs an
+    induction circuit). Measured on val: docs/agent.md.
+    """
+    description = observation.get("description") if describe_observation else None
+    tail = (
+        f"Actions: {', '.join(action_names)}.\n"
+        f"Reply with the next action in this format: {COMPACT_ANSWER.format(action='action name')}\n"
+    )
+    if description:
+        tail += f"Now: {description}\n"
+    tail += f"Instruction: {instruction.rstrip('.')}."
+    content = [
+        {"type": "text", "text": observation_header(observation, instruction, style="compact",
+                                                     describe_observation=describe_observation)},
+        {"type": "image"},
+        {"type": "text", "text": memory_block(context, "compact")},
+        {"type": "text", "text": tail},
+    ]  # fmt: skip
+    return [{"role": "user", "content": content}], [observation["head_rgb"]]
+
+
+def compact_answer(action: str) -> str:
+    """The reply the compact prompt asks for (what an agent trained on it says)."""
+    return COMPACT_ANSWER.format(action=action)
 
 
 def system_prompt(action_names: Sequence[str]) -> str:
@@ -180,6 +278,9 @@ def action_messages(
     action_names: Sequence[str],
     *,
     context_images: int = 0,
+    style: str = "full",
+    describe_observation: bool = True,
+    memory_first: bool = False,
 ) -> ChatPrompt:
     """The acting prompt ``M_a(O_c, I, c)`` as one user turn, and its images.
 
@@ -191,7 +292,11 @@ def action_messages(
 
     Keyword Args:
         context_images: also show the images of the last ``k`` kept observations (EmbodiedBench's
-            ``multistep``); 0 shows none.
+            ``multistep``); 0 shows none. Full style only.
+        style: ``"full"`` (EmbodiedBench's shape) or ``"compact"`` (:func:`compact_messages`).
+        describe_observation: put the current observation's description in the header.
+        memory_first: full style: move the memory (:func:`memory_block`) to right after the current image, so a
+            span ending there reads ``(O_c, I, c)``; the compact style always has it there.
 
     Returns:
         ``(messages, images)``: images are ``[O_c's image, then the context images oldest first]``.
@@ -200,13 +305,23 @@ def action_messages(
         raise ValueError("action_names is empty; the agent needs at least one action to choose from")
     if context_images < 0:
         raise ValueError(f"context_images must be >= 0, got {context_images}")
+    _check_style(style)
+    if style == "compact":
+        if context_images:
+            raise ValueError(
+                "context_images is a full-style option; the compact prompt shows no context images"
+            )
+        return compact_messages(
+            observation, instruction, context, action_names, describe_observation=describe_observation
+        )
     instruction = instruction.rstrip(".")
     last = len(action_names) - 1
     body = system_prompt(action_names) + f"\n\n## Now the human instruction is: {instruction}."
-    if context:
+    if context and not memory_first:
         body += "\n\n## Your memory (the steps you chose to remember, oldest first):\n" + render_context(
             context
         )
+    if context:
         closing = (
             f"Considering your memory and the current image state, to achieve the human instruction: "
             f"'{instruction}', you are supposed to output in json. You need to describe current visual state from "
@@ -222,10 +337,10 @@ def action_messages(
         )
     closing += "\n\n" + JSON_FORMAT
     shown = list(context[-context_images:]) if context_images and context else []
-    content: list[dict[str, Any]] = [
-        {"type": "text", "text": observation_header(observation, instruction)},
-        {"type": "image"},
-    ]
+    header = observation_header(observation, instruction, describe_observation=describe_observation)
+    content: list[dict[str, Any]] = [{"type": "text", "text": header}, {"type": "image"}]
+    if memory_first:
+        content.append({"type": "text", "text": memory_block(context)})
     if shown:
         # Chat templates join adjacent items with no separator, so each text item carries its own newlines.
         text = body + "\n\n## Images of your last remembered observations:"
@@ -239,34 +354,63 @@ def action_messages(
     return [{"role": "user", "content": content}], images
 
 
-def embed_messages(observation: dict[str, Any], instruction: str) -> ChatPrompt:
-    """The prefix of :func:`action_messages` that the embedding is pooled over: header and current image."""
-    content = [{"type": "text", "text": observation_header(observation, instruction)}, {"type": "image"}]
+def embed_messages(
+    observation: dict[str, Any],
+    instruction: str,
+    context: Sequence[MemoryEntry] | None = None,
+    *,
+    style: str = "full",
+    describe_observation: bool = True,
+) -> ChatPrompt:
+    """The prefix of :func:`action_messages` that the embedding is pooled over: header and current image, and the
+    memory block too when ``context`` is given (``embedding_span="context"``; the acting prompt must then place
+    the memory first)."""
+    header = observation_header(
+        observation, instruction, style=style, describe_observation=describe_observation
+    )
+    content = [{"type": "text", "text": header}, {"type": "image"}]
+    if context is not None:
+        content.append({"type": "text", "text": memory_block(context, style)})
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
 
 
 def keep_messages(
-    observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
+    observation: dict[str, Any],
+    instruction: str,
+    context: Sequence[MemoryEntry],
+    *,
+    style: str = "full",
+    describe_observation: bool = True,
 ) -> ChatPrompt:
     """The μ_Simple question: should the current observation be stored in memory? (answer: yes or no).
 
     The paper's simple baseline queries the MLLM itself for ``b`` instead of training a head. The prompt starts
     with the same header and image as :func:`action_messages`.
     """
-    body = (
-        f"{ROLE}\n\nYou keep a memory of past observations. Only the observations you store are shown to you at "
-        f"later steps, and your memory holds only a few, so store an observation only if it will help you carry "
-        f"out the instruction later (for example, it shows an object or a door you will need)."
+    header = observation_header(
+        observation, instruction, style=style, describe_observation=describe_observation
     )
-    if context:
-        body += "\n\n## Your memory (oldest first):\n" + render_context(context)
-    body += (
-        f"\n\nThe human instruction is: {instruction.rstrip('.')}. Should the current observation be stored in "
-        f"your memory? Answer with one word: yes or no."
-    )
-    content = [
-        {"type": "text", "text": observation_header(observation, instruction)},
-        {"type": "image"},
-        {"type": "text", "text": body},
-    ]
+    if style == "compact":
+        body = memory_block(context, "compact") + (
+            "Only stored observations are shown to you later. Should the current observation be stored in "
+            "memory? Answer yes or no."
+        )
+    else:
+        body = (
+            f"{ROLE}\n\nYou keep a memory of past observations. Only the observations you store are shown to you "
+            f"at later steps, and your memory holds only a few, so store an observation only if it will help you "
+            f"carry out the instruction later (for example, it shows an object or a door you will need)."
+        )
+        if context:
+            body += "\n\n## Your memory (oldest first):\n" + render_context(context)
+        body += (
+            f"\n\nThe human instruction is: {instruction.rstrip('.')}. Should the current observation be stored "
+            f"in your memory? Answer with one word: yes or no."
+        )
+    content = [{"type": "text", "text": header}, {"type": "image"}, {"type": "text", "text": body}]
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
+
+
+def _check_style(style: str) -> None:
+    if style not in PROMPT_STYLES:
+        raise ValueError(f"prompt style {style!r} is not supported; valid: {PROMPT_STYLES}")

@@ -1,0 +1,41 @@
+# @package pretrain
+# The agent MemCtrl trains itself (memctrl/agent): a tiny LLaVA trained from scratch by behaviour cloning on
+# BabyAI-EB's train split, at most 20 minutes on 2 CPU cores. Every setting was chosen on the val split (docs/agent.md).
+steps: 8000                           # AdamW steps (batches); on a shared CPU time_limit_min ends it first
+batch_size: 8                         # demonstrations (prompts) per step
+lr: 6.0e-3                            # peak learning rate
+min_lr: 1.0e-4                        # learning rate at the end of the cosine decay
+warmup_steps: 100                     # steps of linear warm-up
+weight_decay: 0.01                    # AdamW's decoupled weight decay
+grad_clip: 1.0                        # max gradient norm
+time_limit_min: 18                    # min of training wall clock; it stops there, the lr decayed (0 = no limit)
+torch_threads: 1                      # intra-op threads; 1: on a shared CPU, 2 stalls in OpenMP barriers (3x slower, measured)
+steps_per_chunk: 25                   # batches drawn together (episodes -> demonstrations, grouped by length)
+report_window: 50                     # steps averaged for the first/last loss in pretrain.json
+checkpoint_every: 100                 # steps between crash-safe checkpoints
+val_every: 2000                       # steps between val runs (0 = only at the end)
+val_episodes: 2                       # val episodes per subset (complete memory, h = 8); 0 = no validation
+
+# What the agent sees: HFBackbone's options it is trained for (backbone.prompt, ...), identical at test time.
+prompt: compact                       # full | compact (prompts.py)
+describe_observation: true            # the current observation's text description in the prompt
+image_size: 56                        # px, = 7 view tiles x model.patch_size (one patch per tile)
+max_new_tokens: 16                    # tokens; the compact answer is about 11
+
+# Demonstrations (teacher.py): ContextPlanner with every imperfection off, on contexts from mixed memory policies.
+horizons: [2, 4, 8, null]             # context horizons drawn per episode (null = unlimited)
+random_rates: [0.25, 0.5, 0.75]       # keep rates of the "random" memory policy, drawn per episode
+action_noise: 0.1                     # chance per step of executing a random action (the label stays the teacher's)
+vocab_episodes: 100                   # train episodes per subset whose prompts the vocabulary is collected from
+
+model:
+  patch_size: 8                       # px per view tile and image patch
+  vision_hidden_size: 64              # CLIP width
+  vision_layers: 2                    # CLIP layers
+  vision_heads: 2                     # CLIP attention heads
+  hidden_size: 64                     # Llama width (D, the embedding μ reads)
+  layers: 2                           # Llama layers
+  heads: 4                            # Llama attention heads
+  kv_heads: 4                         # Llama key/value heads
+  intermediate_size: 256              # Llama MLP width
+  max_positions: 4096                 # tokens; an unlimited-horizon prompt is at most about 1600

@@ -1,0 +1,106 @@
+"""Behaviour-cloning batches: demonstrations rendered with HFBackbone's own prompt functions and image resize.
+
+A batch row is the acting prompt exactly as ``HFBackbone`` sends it (``prompts.action_messages`` with the same
+``style`` and ``describe_observation``, the processor's chat template, ``hf.resize_image``), followed by the
+teacher's answer in the compact format and the end-of-turn token. Only the answer's tokens carry a label.
+
+Demonstrations are drawn in chunks: chunk ``j`` is a fixed function of ``(seed, j)`` (episodes, memory policies,
+horizons), so a resumed run regenerates exactly the batches it would have seen.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from memctrl.agent.teacher import MEMORY_POLICIES, Demonstration, demonstrations
+from memctrl.agent.tokenizer import ASSISTANT, END
+from memctrl.backbones import prompts
+from memctrl.backbones.hf import resize_image
+from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
+from memctrl.envs.babyai.env import TRAIN_EPISODES
+
+IGNORE = -100  # label of a token the loss skips
+
+
+def draw_chunk(cfg: Any, envs: dict[str, BabyAIEBEnv], seed: int, chunk: int) -> list[list[Demonstration]]:
+    """Chunk ``chunk``'s ``cfg.steps_per_chunk`` batches of ``cfg.batch_size`` demonstrations.
+
+    Episodes (subset, train index, memory policy, horizon) are drawn until the chunk is full; its rows are grouped
+    by context length so a batch pads little, and the batches are shuffled.
+    """
+    rng = np.random.default_rng([seed, chunk])
+    need = cfg.steps_per_chunk * cfg.batch_size
+    rows: list[Demonstration] = []
+    while len(rows) < need:
+        subset = SUBSETS[int(rng.integers(len(SUBSETS)))]
+        policy = MEMORY_POLICIES[int(rng.integers(len(MEMORY_POLICIES)))]
+        horizon = cfg.horizons[int(rng.integers(len(cfg.horizons)))]
+        rate = float(rng.choice(cfg.random_rates))
+        rows += demonstrations(
+            envs[subset], int(rng.integers(TRAIN_EPISODES)), policy=policy, rate=rate, horizon=horizon,
+            action_noise=cfg.action_noise, rng=rng,
+        )  # fmt: skip
+    order = rng.permutation(len(rows))[:need]
+    order = sorted(order, key=lambda i: len(rows[i].context))
+    batches = [[rows[i] for i in order[k : k + cfg.batch_size]] for k in range(0, need, cfg.batch_size)]
+    return [batches[i] for i in rng.permutation(len(batches))]
+
+
+def train_envs(resolution: int) -> dict[str, BabyAIEBEnv]:
+    return {subset: BabyAIEBEnv(subset, split="train", resolution=resolution) for subset in SUBSETS}
+
+
+def chat(demo: Demonstration, cfg: Any) -> prompts.ChatPrompt:
+    return prompts.action_messages(
+        demo.observation, demo.instruction, demo.context, demo.action_names, style=cfg.prompt,
+        describe_observation=cfg.describe_observation,
+    )  # fmt: skip
+
+
+def encode(processor: Any, batch: list[Demonstration], cfg: Any) -> dict[str, torch.Tensor]:
+    """``input_ids``, ``attention_mask``, ``pixel_values`` and ``labels`` (the answer's tokens) of a batch, right-padded."""
+    texts, images = [], []
+    for demo in batch:
+        messages, arrays = chat(demo, cfg)
+        prompt = processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        texts.append(f"{prompt}{prompts.compact_answer(demo.action)} {END}")
+        images.append([resize_image(array, cfg.image_size) for array in arrays])
+    side, processor.tokenizer.padding_side = processor.tokenizer.padding_side, "right"
+    try:
+        inputs = processor(
+            text=texts, images=images, padding=True, add_special_tokens=False, return_tensors="pt"
+        )
+    finally:
+        processor.tokenizer.padding_side = side
+    ids = inputs["input_ids"]  # (B, L)
+    positions = torch.arange(ids.shape[1])
+    # The answer starts after the last assistant marker; padding carries no label.
+    assistant = processor.tokenizer.convert_tokens_to_ids(ASSISTANT)
+    start = ids.shape[1] - 1 - (ids == assistant).flip(1).int().argmax(dim=1)  # (B,)
+    answer = (positions[None] > start[:, None]) & inputs["attention_mask"].bool()
+    inputs["labels"] = torch.where(answer, ids, torch.full_like(ids, IGNORE))
+    return dict(inputs)
+
+
+def corpus(cfg: Any, seed: int) -> list[str]:
+    """Texts the vocabulary is collected from: train-split prompts in both styles and the answers' format."""
+    rng = np.random.default_rng([seed, 10**6])
+    envs = {subset: BabyAIEBEnv(subset, split="train", render=False) for subset in SUBSETS}
+    texts = [prompts.compact_answer("turn left")]
+    for env in envs.values():
+        for _ in range(cfg.vocab_episodes):
+            demos = demonstrations(
+                env, int(rng.integers(TRAIN_EPISODES)), policy="complete", rate=1.0, horizon=2, action_noise=0.2,
+                rng=rng,
+            )  # fmt: skip
+            for demo in demos[:: max(1, len(demos) // 3)]:
+                demo.observation = {**demo.observation, "head_rgb": None}
+                for style in prompts.PROMPT_STYLES:
+                    messages, _ = prompts.action_messages(
+                        demo.observation, demo.instruction, demo.context, demo.action_names, style=style
+                    )
+                    texts += [item["text"] for item in messages[0]["content"] if item["type"] == "text"]
+    return texts

@@ -1,0 +1,160 @@
+"""The agent's competence: success rates of any backbone on BabyAI-EB under a constant gate, in a plain loop.
+
+Each subset's episodes play as one batch of ``MemoryControlEnv`` (the pipeline's own env: decode by action name,
+the memory rule, ``update_memory``) with the gate fixed at keep-everything (``complete``) or keep-nothing
+(``none``), so the agent is exactly what the memory heads are trained against.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
+from memctrl.envs.memory_env import MemoryControlEnv
+
+GATES = {"complete": 1.0, "none": 0.0}
+
+SUMMARY = "pretrain.json"  # what a finished pretraining run writes last into the agent directory
+
+
+def success_rates(
+    backbone: Any,
+    *,
+    split: str,
+    episodes: int,
+    gate: str = "complete",
+    horizon: int | None = 8,
+    subsets: Sequence[str] = SUBSETS,
+    resolution: int = 56,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Success rate per subset (and their ``"mean"``) over episodes ``0 .. episodes - 1`` of ``split``.
+
+    Args:
+        backbone: the frozen agent (``HFBackbone`` or any ``Backbone``).
+
+    Keyword Args:
+        split: BabyAI-EB split (``"val"`` to choose settings, ``"eval"`` once at the end).
+        episodes: episodes per subset, played as one batch.
+        gate: ``"complete"`` or ``"none"``.
+        horizon: the most entries handed to the agent (``None``: unlimited).
+        resolution: ``head_rgb`` side in pixels.
+        seed: BabyAI-EB world seed.
+    """
+    if gate not in GATES:
+        raise ValueError(f"gate {gate!r} is not one of {sorted(GATES)}")
+    rates = {}
+    for subset in subsets:
+        envs = [BabyAIEBEnv(subset, split=split, seed=seed, resolution=resolution) for _ in range(episodes)]
+        env = MemoryControlEnv(envs, backbone, horizon=horizon, episodes="sequential", text_observation=False)
+        td = env.reset()
+        success: list[float | None] = [None] * episodes
+        action = torch.full((episodes, 1), GATES[gate])
+        while any(s is None for s in success):
+            out = env.step(TensorDict({"action": action}, batch_size=[episodes]))["next"]
+            for k in (out["done"].reshape(-1)).nonzero().reshape(-1).tolist():
+                if success[k] is None:
+                    success[k] = float(out["task_success"][k])
+        rates[subset] = sum(success) / episodes
+        del td
+    rates["mean"] = sum(rates[s] for s in subsets) / len(subsets)
+    return rates
+
+
+def teacher_agreement(
+    backbone: Any, *, split: str, episodes: int, horizon: int | None = 8, resolution: int = 56, seed: int = 0
+) -> dict[str, float]:
+    """Per subset, the share of the teacher's steps at which the agent's decoded action is the teacher's.
+
+    The teacher (``teacher.py``) plays each episode with complete memory at ``horizon``; at every step the agent is
+    shown the same observation, instruction and context. States are the teacher's, so this is the behaviour-cloning
+    accuracy on val, without the compounding of the agent's own mistakes that success measures.
+    """
+    from memctrl.agent.teacher import demonstrations
+    from memctrl.backbones.decoding import decode_plan
+
+    rates, rng = {}, np.random.default_rng(seed)
+    for subset in SUBSETS:
+        env = BabyAIEBEnv(subset, split=split, seed=seed, resolution=resolution)
+        demos = [
+            demo
+            for index in range(episodes)
+            for demo in demonstrations(
+                env, index, policy="complete", rate=1.0, horizon=horizon, action_noise=0.0, rng=rng
+            )
+        ]
+        agree = 0
+        for start in range(0, len(demos), 32):
+            batch = demos[start : start + 32]
+            texts, _ = backbone.act_and_embed(
+                [d.observation for d in batch], [d.instruction for d in batch], [d.context for d in batch],
+                [d.action_names for d in batch],
+            )  # fmt: skip
+            agree += sum(
+                decode_plan(t, d.action_names)[:1] == [d.action] for t, d in zip(texts, batch, strict=True)
+            )
+        rates[subset] = agree / len(demos)
+    rates["mean"] = sum(rates[s] for s in SUBSETS) / len(SUBSETS)
+    return rates
+
+
+def main() -> None:
+    """``python -m memctrl.agent.play --agent D/agent --split val --gate complete``: one line of JSON per gate."""
+    import argparse
+    import json
+    import time
+
+    from memctrl.backbones.hf import HFBackbone
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--agent", required=True, help="a save_pretrained directory (D/agent)")
+    parser.add_argument("--split", choices=("val", "eval"), default="val")
+    parser.add_argument("--episodes", type=int, default=50, help="episodes per subset")
+    parser.add_argument("--gates", nargs="*", choices=sorted(GATES), default=["complete", "none"])
+    parser.add_argument("--horizon", type=int, default=8, help="entries handed to the agent; 0 = unlimited")
+    parser.add_argument(
+        "--describe-observation",
+        choices=("true", "false"),
+        default=None,
+        help="override the trained setting (default: the agent's pretrain.json)",
+    )
+    parser.add_argument("--embedding-span", choices=("observation", "context"), default="observation")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument(
+        "--agreement",
+        action="store_true",
+        help="also the per-step agreement with the teacher on its own states",
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    with open(f"{args.agent}/{SUMMARY}") as f:
+        options = json.load(f)["backbone"]
+    if args.describe_observation is not None:
+        options["describe_observation"] = args.describe_observation == "true"
+    backbone = HFBackbone(args.agent, **options, embedding_span=args.embedding_span)
+    for gate in args.gates:
+        start = time.perf_counter()
+        rates = success_rates(
+            backbone, split=args.split, episodes=args.episodes, gate=gate, horizon=args.horizon or None,
+            resolution=options["image_size"],
+        )  # fmt: skip
+        record = {"split": args.split, "gate": gate, "horizon": args.horizon or None, **options}
+        record |= {k: round(v, 3) for k, v in rates.items()} | {"seconds": round(time.perf_counter() - start)}
+        print(json.dumps(record), flush=True)
+    if args.agreement:
+        rates = teacher_agreement(
+            backbone, split=args.split, episodes=args.episodes, horizon=args.horizon or None,
+            resolution=options["image_size"],
+        )  # fmt: skip
+        print(
+            json.dumps({"split": args.split, "teacher_agreement": {k: round(v, 3) for k, v in rates.items()}})
+        )
+
+
+if __name__ == "__main__":
+    main()

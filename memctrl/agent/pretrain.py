@@ -1,0 +1,204 @@
+"""Train the agent from scratch by behaviour cloning on BabyAI-EB's train split; save it as a checkpoint.
+
+``pretrain(cfg, output_dir)`` builds the tokenizer (``tokenizer.py``) and a tiny LLaVA (``model.py``), then runs
+AdamW on the teacher's demonstrations (``teacher.py``) rendered exactly as ``HFBackbone`` prompts
+(``data.py``), with a warm-up and a cosine decay. It prints validation success (BabyAI-EB's ``val`` split,
+complete memory at h = 8, played through ``HFBackbone`` from a saved copy) every ``val_every`` steps and at the
+end, and saves model and processor with ``save_pretrained`` into ``<output_dir>/agent/``, which then loads like
+any hub checkpoint. An ``agent/`` that holds a finished agent (its ``pretrain.json``) is reused as it is.
+
+Crash safety: the processor (vocabulary) is saved before the first step and the model, optimizer and step every
+``checkpoint_every`` steps into ``<output_dir>/pretrain/``, atomically; a killed run resumes at the step of its
+last checkpoint and, because batches are a fixed function of ``(seed, step)`` (``data.draw_chunk``), goes on with
+the batches it would have seen. ``agent/`` appears in one rename, so it is never half written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+from transformers import AutoProcessor
+from transformers.utils import logging as hf_logging
+
+from memctrl.agent import data
+from memctrl.agent.model import build_agent, parameter_count
+from memctrl.agent.play import SUMMARY, success_rates
+from memctrl.agent.tokenizer import build_tokenizer
+from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
+
+AGENT_DIR, WORK_DIR = "agent", "pretrain"
+STAGE = "pretrain"
+
+
+def is_finished(agent_dir: Path) -> bool:
+    """Whether ``agent_dir`` holds an agent a finished run saved (its summary is written last, inside it)."""
+    return (agent_dir / SUMMARY).is_file() and (agent_dir / "config.json").is_file()
+
+
+def agent_backbone_kwargs(cfg: Any) -> dict[str, Any]:
+    """The ``HFBackbone`` options the agent is trained for: the prompt it learned and the image size it saw."""
+    return {
+        "prompt": cfg.prompt,
+        "describe_observation": cfg.describe_observation,
+        "image_size": cfg.image_size,
+        "max_new_tokens": cfg.max_new_tokens,
+    }
+
+
+def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) -> Path:
+    """Train (or resume, or reuse) the agent; returns ``<output_dir>/agent``.
+
+    Args:
+        cfg: the ``pretrain:`` block (configs/pretrain/default.yaml documents every key).
+        output_dir: the run's directory.
+
+    Keyword Args:
+        seed: seeds the vocabulary's corpus, the weights and the demonstrations.
+        progress: show a tqdm bar.
+
+    Examples:
+        >>> agent = pretrain(cfg.pretrain, Path("outputs/agent"), seed=0)  # doctest: +SKIP
+        >>> HFBackbone(str(agent), **agent_backbone_kwargs(cfg.pretrain))  # doctest: +SKIP
+    """
+    output_dir = Path(output_dir)
+    agent_dir, work = output_dir / AGENT_DIR, output_dir / WORK_DIR
+    if is_finished(agent_dir):
+        print(f"[pretrain] reusing the finished agent in {agent_dir}")
+        return agent_dir
+    if cfg.image_size != 7 * cfg.model.patch_size:
+        raise ValueError(
+            f"pretrain.image_size={cfg.image_size} must be 7 * model.patch_size = {7 * cfg.model.patch_size} px "
+            f"(one patch per view tile)"
+        )
+    hf_logging.disable_progress_bar()
+    torch.set_num_threads(cfg.torch_threads)
+    processor_dir, checkpoint = work / "processor", work / "checkpoint.pt"
+    if not (processor_dir / "tokenizer.json").is_file():
+        tokenizer = build_tokenizer(data.corpus(cfg, seed))
+        _, processor = build_agent(tokenizer, cfg.model, seed=seed)
+        _save_dir(processor, processor_dir)
+    processor = AutoProcessor.from_pretrained(processor_dir)
+    model, _ = build_agent(processor.tokenizer, cfg.model, seed=seed)
+    model.config._attn_implementation = "sdpa"
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay
+    )
+    step, losses, elapsed, history = 0, [], 0.0, []
+    if checkpoint.is_file():
+        state = load_checkpoint(checkpoint, STAGE)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        step, losses, elapsed = int(state["step"]), list(state["losses"]), float(state["elapsed"])
+        history = json.loads(state["history"])
+        print(f"[pretrain] resuming at step {step} of {cfg.steps} from {checkpoint}")
+    print(
+        f"[pretrain] agent: {parameter_count(model) / 1e6:.2f} M parameters, vocabulary {len(processor.tokenizer)}"
+    )
+    envs = data.train_envs(cfg.image_size)
+    start, chunk_index, chunk = time.perf_counter() - elapsed, -1, []
+    bar = tqdm(total=cfg.steps, initial=step, desc="pretrain agent", disable=not progress, dynamic_ncols=True)
+    model.train()
+    limit = 60 * cfg.time_limit_min if cfg.time_limit_min else math.inf  # s
+    while step < cfg.steps and (time.perf_counter() - start) < limit:
+        if step // cfg.steps_per_chunk != chunk_index:
+            chunk_index = step // cfg.steps_per_chunk
+            chunk = data.draw_chunk(cfg, envs, seed, chunk_index)
+        batch = data.encode(processor, chunk[step % cfg.steps_per_chunk], cfg)
+        for group in optimizer.param_groups:
+            group["lr"] = _learning_rate(cfg, step, (time.perf_counter() - start) / limit)
+        loss = model(**batch).loss
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        step += 1
+        losses.append(loss.item())
+        bar.update(1)
+        bar.set_postfix(loss=f"{sum(losses[-20:]) / len(losses[-20:]):.3f}")
+        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
+            history.append(_validate(model, processor, cfg, work, step, seed))
+            model.train()
+        if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+            _checkpoint(checkpoint, model, optimizer, step, losses, time.perf_counter() - start, history)
+    bar.close()
+    seconds = time.perf_counter() - start
+    _checkpoint(checkpoint, model, optimizer, step, losses, seconds, history)
+    final = _validate(model, processor, cfg, work, step, seed) if cfg.val_episodes else {}
+    summary = {
+        "steps": step,
+        "planned_steps": cfg.steps,
+        "seconds": round(seconds, 1),
+        "parameters": parameter_count(model),
+        "loss_first": _mean(losses[: cfg.report_window]),
+        "loss_last": _mean(losses[-cfg.report_window :]),
+        "val_success_complete_h8": final,
+        "val_history": history,
+        "backbone": agent_backbone_kwargs(cfg),
+    }
+    staging = output_dir / f".{AGENT_DIR}.tmp"
+    shutil.rmtree(staging, ignore_errors=True)
+    _save_dir(model, staging)
+    processor.save_pretrained(staging)
+    atomic_write_text(staging / SUMMARY, json.dumps(summary, indent=1))
+    shutil.rmtree(agent_dir, ignore_errors=True)  # an unfinished leftover (no summary)
+    os.replace(staging, agent_dir)
+    print(f"[pretrain] saved the agent to {agent_dir} ({step} steps, {seconds / 60:.1f} min)")
+    return agent_dir
+
+
+def _learning_rate(cfg: Any, step: int, time_used: float) -> float:
+    """Linear warm-up, then a cosine decay over whichever budget runs out first: the steps or the wall clock
+    (``time_used`` is the fraction of ``time_limit_min`` spent), so a slow, shared CPU still ends decayed."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = max((step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps), time_used)
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _validate(model, processor, cfg: Any, work: Path, step: int, seed: int) -> dict[str, Any]:
+    """Val success with complete memory at h = 8, through ``HFBackbone`` loading a saved copy of the agent."""
+    from memctrl.backbones.hf import HFBackbone
+
+    if not cfg.val_episodes:
+        return {}
+    snapshot = work / "val_agent"
+    _save_dir(model, snapshot)
+    processor.save_pretrained(snapshot)
+    backbone = HFBackbone(str(snapshot), **agent_backbone_kwargs(cfg))
+    rates = success_rates(
+        backbone, split="val", episodes=cfg.val_episodes, horizon=8, resolution=cfg.image_size, seed=seed
+    )
+    line = " ".join(f"{k}={v:.2f}" for k, v in rates.items())
+    tqdm.write(f"[pretrain] step {step}: val success (complete, h=8, {cfg.val_episodes}/subset): {line}")
+    return {"step": step, **{k: round(v, 3) for k, v in rates.items()}}
+
+
+def _checkpoint(
+    path: Path, model, optimizer, step: int, losses: list[float], elapsed: float, history
+) -> None:
+    state = {
+        "step": step,
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "losses": losses,
+        "elapsed": elapsed,
+        "history": json.dumps(history),
+    }
+    save_checkpoint(path, state)
+
+
+def _save_dir(obj: Any, directory: Path) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    obj.save_pretrained(directory)
+
+
+def _mean(values: list[float]) -> float:
+    return round(sum(values) / len(values), 4) if values else float("nan")

@@ -1,0 +1,109 @@
+"""Demonstrations for behaviour cloning: the teacher, and the memory policies that build its contexts.
+
+The teacher is ``ContextPlanner`` with every imperfection off (``p_random_action = p_hallucinate = p_distract =
+0``). It acts only on what the agent is shown: the current observation, the instruction and the context the
+episode's memory policy built (the planner keeps no state between calls), so each label is a function of the
+agent's own input, apart from the planner's coin flips while exploring. The privileged ``OracleExpert`` plays
+with the memory rule off and plans on the true map, so its choices cannot be read off the prompt.
+
+Contexts come from a memory policy drawn per episode (:data:`MEMORY_POLICIES`), at a horizon drawn per episode
+(``None`` is unlimited); a finite horizon over ``complete`` is a sliding window. The agent thus sees contexts
+from no single gate. ``action_noise`` executes a random action instead of the teacher's with that chance while
+the label stays the teacher's (DART, Laskey et al. 2017): the demonstrations then cover the recoveries from
+mistakes the agent will make. BabyAI-EB's memory rule is on throughout.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from memctrl.envs.babyai.planner_policy import ContextPlanner, PlannerConfig
+from memctrl.memory import MemoryBank, MemoryEntry, update_memory
+
+# complete: keep every step; none: keep nothing; random: keep each step with a rate drawn per episode;
+# rule: keep the first step, any view showing an object the context does not, and every go-through or put-down.
+MEMORY_POLICIES = ("complete", "none", "random", "rule")
+
+
+@dataclass
+class Demonstration:
+    """One step the agent learns from: its input and the teacher's action."""
+
+    observation: dict[str, Any]
+    instruction: str
+    context: list[MemoryEntry]
+    action_names: list[str]
+    action: str
+
+
+def rule_keep(entry: MemoryEntry, context: Sequence[MemoryEntry]) -> bool:
+    """The ``rule`` gate: what the agent can know decides. Keeps the first step, a view showing an object or door
+    that no context observation shows, and steps whose effect later views do not show (passing a door, putting
+    something down)."""
+    if entry.step == 0:
+        return True
+    if entry.success and entry.action.startswith(("go through", "put down")):
+        return True
+    remembered = {o["name"] for e in context for o in e.observation["objects"]}
+    return any(o["name"] not in remembered for o in entry.observation["objects"])
+
+
+def keep(
+    policy: str, rate: float, entry: MemoryEntry, context: Sequence[MemoryEntry], rng: np.random.Generator
+) -> bool:
+    if policy == "complete":
+        return True
+    if policy == "none":
+        return False
+    if policy == "random":
+        return bool(rng.random() < rate)
+    return rule_keep(entry, context)
+
+
+def demonstrations(
+    env: Any,
+    episode_index: int,
+    *,
+    policy: str,
+    rate: float,
+    horizon: int | None,
+    action_noise: float,
+    rng: np.random.Generator,
+) -> list[Demonstration]:
+    """Play one episode with the teacher under ``policy``; every step it took is one demonstration.
+
+    Args:
+        env: a ``BabyAIEBEnv`` (rendered: the agent sees images).
+        episode_index: which episode of its split.
+
+    Keyword Args:
+        policy: one of :data:`MEMORY_POLICIES`; ``rate``: its keep rate when ``"random"``.
+        horizon: the most entries in the context (``None``: unlimited).
+        action_noise: chance per step of executing a random action instead of the teacher's (label unchanged).
+        rng: drives the policy, the noise and the teacher's exploration.
+    """
+    if policy not in MEMORY_POLICIES:
+        raise ValueError(f"memory policy {policy!r} is not one of {MEMORY_POLICIES}")
+    teacher = ContextPlanner(
+        PlannerConfig(p_random_action=0.0, p_hallucinate=0.0, p_distract=0.0, seed=int(rng.integers(2**31)))
+    )
+    observation, done = env.reset(episode_index), False
+    instruction, names = env.episode_language_instruction, list(env.language_skill_set)
+    bank, out = MemoryBank(horizon), []
+    while not done:
+        context = bank.context()
+        action = teacher.act(observation, instruction, context, names)["executable_plan"][0]["action_name"]
+        out.append(Demonstration(observation, instruction, context, names, action))
+        executed = str(rng.choice(names)) if rng.random() < action_noise else action
+        next_observation, _, done, info = env.step(executed, context=[e.observation for e in context])
+        entry = MemoryEntry(
+            observation, executed, info["env_feedback"], step=int(observation["env_step"]),
+            success=bool(info["last_action_success"]),
+        )  # fmt: skip
+        update_memory(bank, entry, keep(policy, rate, entry, context, rng))
+        observation = next_observation
+    return out

@@ -1,0 +1,281 @@
+"""The agent MemCtrl trains itself (memctrl/agent): tokenizer, toy pretraining, resume and reuse, and the saved
+agent played through HFBackbone exactly as any checkpoint. The toy run trains once per session (module fixture)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from transformers import AutoModelForImageTextToText, AutoProcessor
+
+from memctrl.agent import agent_backbone_kwargs, data, pretrain
+from memctrl.agent.pretrain import AGENT_DIR, SUMMARY, WORK_DIR
+from memctrl.agent.teacher import MEMORY_POLICIES, demonstrations, rule_keep
+from memctrl.agent.tokenizer import SPECIAL_TOKENS, build_tokenizer
+from memctrl.backbones import prompts
+from memctrl.backbones.decoding import decode_plan
+from memctrl.backbones.hf import HFBackbone
+from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
+from memctrl.envs.memory_env import EMPTY_PLAN
+from memctrl.memory import MemoryEntry
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TOY_STEPS = 12
+
+
+def toy_config(**overrides):
+    """``configs/pretrain/toy.yaml`` as ``pretrain_agent.yaml`` composes it; no validation runs (they cost time)."""
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        cfg = compose(config_name="pretrain_agent", overrides=["pretrain=toy", "pretrain.val_episodes=0"])
+    for key, value in overrides.items():
+        cfg.pretrain[key] = value
+    return cfg.pretrain
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory) -> Path:
+    output_dir = tmp_path_factory.mktemp("toy")
+    pretrain(toy_config(steps=TOY_STEPS), output_dir, seed=0, progress=False)
+    return output_dir
+
+
+@pytest.fixture(scope="module")
+def agent(toy_run) -> HFBackbone:
+    return HFBackbone(str(toy_run / AGENT_DIR), **agent_backbone_kwargs(toy_config()))
+
+
+def episode(subset: str = "long_horizon", index: int = 0) -> tuple[BabyAIEBEnv, dict]:
+    env = BabyAIEBEnv(subset, split="val", resolution=56)
+    return env, env.reset(index)
+
+
+# --- tokenizer and demonstrations ----------------------------------------------------------------------------------
+
+
+def test_tokenizer_round_trips_every_action_name_and_the_special_tokens():
+    tokenizer = build_tokenizer(data.corpus(toy_config(vocab_episodes=2), seed=0))
+    names = set()
+    for subset in SUBSETS:
+        env = BabyAIEBEnv(subset, split="val", render=False)
+        for index in range(3):
+            env.reset(index)
+            names.update(env.language_skill_set)
+    unk = tokenizer.unk_token_id
+    for name in sorted(names):
+        ids = tokenizer(name, add_special_tokens=False)["input_ids"]
+        assert unk not in ids, name
+        assert tokenizer.decode(ids) == name
+    for token in SPECIAL_TOKENS:
+        ids = tokenizer(f"go {token} left", add_special_tokens=False)["input_ids"]
+        assert ids[1] == tokenizer.convert_tokens_to_ids(token) and len(ids) == 3  # one token, never split
+    # Numbers (step labels, distances, rooms) are one token each; punctuation splits off.
+    assert tokenizer.tokenize("Step 17: room (1, 0).") == [
+        "step",
+        "17",
+        ":",
+        "room",
+        "(",
+        "1",
+        ",",
+        "0",
+        ")",
+        ".",
+    ]
+
+
+def test_the_teacher_sees_only_the_context_its_memory_policy_built():
+    env = BabyAIEBEnv("spatial", split="train", resolution=56)
+    rng = np.random.default_rng(0)
+    none = demonstrations(env, 3, policy="none", rate=0.0, horizon=None, action_noise=0.0, rng=rng)
+    assert all(demo.context == [] for demo in none)
+    window = demonstrations(env, 3, policy="complete", rate=1.0, horizon=2, action_noise=0.0, rng=rng)
+    assert [len(demo.context) for demo in window[:4]] == [0, 1, 2, 2][: len(window)]
+    assert all(demo.action in demo.action_names for demo in none + window)
+    assert set(MEMORY_POLICIES) == {"complete", "none", "random", "rule"}
+
+
+def test_rule_keeps_the_first_step_new_objects_and_door_passages():
+    seen = {"objects": [{"name": "red ball"}]}
+    first = MemoryEntry({"objects": []}, "turn left", "", step=0)
+    again = MemoryEntry(seen, "turn left", "", step=3)
+    door = MemoryEntry({"objects": []}, "go through the red door", "", step=4)
+    assert rule_keep(first, []) and rule_keep(door, [])
+    assert rule_keep(again, []) and not rule_keep(again, [MemoryEntry(seen, "turn left", "", step=1)])
+
+
+# --- pretraining: save, load, resume, reuse ------------------------------------------------------------------------
+
+
+def test_toy_pretraining_saves_an_agent_that_loads_like_any_checkpoint(toy_run, agent):
+    directory = toy_run / AGENT_DIR
+    summary = json.loads((directory / SUMMARY).read_text())
+    assert summary["steps"] == TOY_STEPS
+    assert summary["loss_last"] < summary["loss_first"]  # behaviour cloning learns
+    model = AutoModelForImageTextToText.from_pretrained(directory, trust_remote_code=False)
+    processor = AutoProcessor.from_pretrained(directory, trust_remote_code=False)
+    assert type(model).__name__ == "LlavaForConditionalGeneration"
+    assert processor.tokenizer.convert_ids_to_tokens(model.config.image_token_id) == "<image>"
+    assert agent.embedding_dim == model.config.text_config.hidden_size == 32
+    env, observation = episode()
+    texts, embeddings = agent.act_and_embed(
+        [observation], [env.episode_language_instruction], [[]], [env.language_skill_set]
+    )
+    assert embeddings.shape == (1, 32) and isinstance(texts[0], str)
+
+
+def test_a_killed_run_resumes_at_its_checkpoint_step(toy_run, tmp_path, monkeypatch, capsys):
+    cfg = toy_config(steps=TOY_STEPS)
+    calls = {"n": 0}
+    encode = data.encode
+
+    def dies_after_eight_steps(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 8:
+            raise KeyboardInterrupt  # the run is killed during step 9
+        return encode(*args, **kwargs)
+
+    monkeypatch.setattr(data, "encode", dies_after_eight_steps)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(cfg, tmp_path, seed=0, progress=False)
+    assert not (tmp_path / AGENT_DIR).exists()  # nothing half-saved
+    monkeypatch.setattr(data, "encode", encode)
+    pretrain(cfg, tmp_path, seed=0, progress=False)
+    assert "resuming at step 8 of 12" in capsys.readouterr().out
+    resumed = torch.load(tmp_path / WORK_DIR / "checkpoint.pt", weights_only=True)
+    straight = torch.load(toy_run / WORK_DIR / "checkpoint.pt", weights_only=True)
+    # The same batches in the same order: the resumed run ends where the uninterrupted one did.
+    assert resumed["step"] == straight["step"] == TOY_STEPS
+    assert resumed["losses"] == pytest.approx(straight["losses"], rel=1e-4)
+    for name, tensor in straight["model"].items():
+        torch.testing.assert_close(resumed["model"][name], tensor, rtol=1e-4, atol=1e-5)
+
+
+def test_a_finished_agent_is_reused_not_retrained(toy_run, monkeypatch, capsys):
+    weights = toy_run / AGENT_DIR / "model.safetensors"
+    before = weights.stat().st_mtime_ns
+    monkeypatch.setattr(data, "encode", lambda *a, **k: pytest.fail("a finished agent was retrained"))
+    assert pretrain(toy_config(steps=TOY_STEPS * 2), toy_run, seed=0, progress=False) == toy_run / AGENT_DIR
+    assert weights.stat().st_mtime_ns == before and "reusing the finished agent" in capsys.readouterr().out
+
+
+# --- the agent through HFBackbone ----------------------------------------------------------------------------------
+
+
+def kept(env: BabyAIEBEnv, observation: dict, steps: int) -> tuple[list[MemoryEntry], dict]:
+    """``steps`` turns, every one kept: a context and the observation after it."""
+    context = []
+    for _ in range(steps):
+        after, _, _, info = env.step("turn left")
+        context.append(
+            MemoryEntry(observation, "turn left", info["env_feedback"], step=observation["env_step"])
+        )
+        observation = after
+    return context, observation
+
+
+@pytest.mark.parametrize("span", ["observation", "context"])
+def test_compact_prompt_embedding_is_the_one_act_and_embed_gives(toy_run, span):
+    backbone = HFBackbone(
+        str(toy_run / AGENT_DIR), **agent_backbone_kwargs(toy_config()), embedding_span=span
+    )
+    env, observation = episode()
+    context, observation = kept(env, observation, 3)
+    instruction, names = env.episode_language_instruction, env.language_skill_set
+    _, embeddings = backbone.act_and_embed(
+        [observation] * 2, [instruction] * 2, [context, context[:1]], [names] * 2
+    )
+    torch.testing.assert_close(
+        backbone.embed(observation, instruction, context), embeddings[0], atol=1e-5, rtol=1e-4
+    )
+    torch.testing.assert_close(
+        backbone.embed_batch([observation], [instruction], [context[:1]])[0],
+        embeddings[1],
+        atol=1e-5,
+        rtol=1e-4,
+    )
+    # What the span reads: the context moves the embedding only when the span covers it.
+    assert torch.allclose(embeddings[0], embeddings[1]) == (span == "observation")
+
+
+def test_training_prompts_are_the_ones_hfbackbone_sends(agent, toy_run):
+    """data.encode renders a demonstration exactly as the agent's HFBackbone prompts it, answer appended."""
+    env, observation = episode()
+    context, observation = kept(env, observation, 2)
+    demo = data.Demonstration(
+        observation, env.episode_language_instruction, context, env.language_skill_set, "turn right"
+    )
+    batch = data.encode(AutoProcessor.from_pretrained(toy_run / AGENT_DIR), [demo], toy_config())
+    sent = agent._encode(
+        [prompts.action_messages(observation, demo.instruction, context, demo.action_names, style="compact")]
+    )
+    prompt_len = sent["input_ids"].shape[1]
+    assert torch.equal(batch["input_ids"][0, :prompt_len], sent["input_ids"][0])
+    torch.testing.assert_close(batch["pixel_values"], sent["pixel_values"])
+    answer = batch["input_ids"][0, batch["labels"][0] != data.IGNORE]
+    assert decode_plan(
+        agent.processor.tokenizer.decode(answer, skip_special_tokens=True), demo.action_names
+    ) == ["turn right"]
+
+
+def test_without_description_the_agent_gets_only_the_image():
+    env, observation = episode()
+    args = (observation, env.episode_language_instruction, [], env.language_skill_set)
+    with_text, _ = prompts.action_messages(*args, style="compact")
+    without, images = prompts.action_messages(*args, style="compact", describe_observation=False)
+    assert observation["description"] in with_text[0]["content"][0]["text"]
+    assert all(observation["description"] not in item.get("text", "") for item in without[0]["content"])
+    assert [item["type"] for item in without[0]["content"]] == ["text", "image", "text", "text"]
+    assert images[0] is observation["head_rgb"]
+
+
+def test_malformed_agent_output_is_an_invalid_action_never_a_crash(agent):
+    env, observation = episode("base")
+    names = env.language_skill_set
+    for text in [
+        "",
+        "executable _ plan : [ navigate to the",
+        "[ ] ] [",
+        "<unk> <unk>",
+        "[ pick up the ]",
+        "[" * 80,
+    ]:
+        assert decode_plan(text, names) == []
+    # The untrained toy agent's own answer: whatever it says is either a listed action or an invalid one.
+    text = agent.act(observation, env.episode_language_instruction, [], names)
+    plan = decode_plan(text, names)
+    assert all(name in names for name in plan)
+    _, _, _, info = env.step(plan[0] if plan else EMPTY_PLAN, context=[])
+    if not plan:
+        assert info["last_action_success"] == 0.0 and "not an action of this episode" in info["env_feedback"]
+
+
+@pytest.mark.parametrize("span", ["observation", "context"])
+def test_one_prefill_per_step_on_the_trained_agent(toy_run, span):
+    from test_hf_backbone import CallCounter
+
+    backbone = HFBackbone(
+        str(toy_run / AGENT_DIR), **agent_backbone_kwargs(toy_config()), embedding_span=span
+    )
+    env, observation = episode()
+    context, observation = kept(env, observation, 2)
+    args = (
+        [observation] * 2,
+        [env.episode_language_instruction] * 2,
+        [context, []],
+        [env.language_skill_set] * 2,
+    )
+    chats = [prompts.action_messages(*row, style="compact") for row in zip(*args, strict=True)]
+    prompt_len = backbone._encode(chats)["input_ids"].shape[1]
+    text_calls = CallCounter(backbone.model.model.language_model)
+    vision_calls = CallCounter(backbone.model.model.vision_tower)
+    try:
+        backbone.act_and_embed(*args)
+    finally:
+        text_calls.handle.remove()
+        vision_calls.handle.remove()
+    assert text_calls.lengths[0] == prompt_len and set(text_calls.lengths[1:]) <= {1}
+    assert len(text_calls.lengths) <= backbone.max_new_tokens and len(vision_calls.lengths) == 1
