@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -25,13 +26,28 @@ def offline_heads(cfg: DictConfig) -> list[str]:
             and m.labels in cfg.expert.labels]  # fmt: skip
 
 
+def trains_own_agent(cfg: DictConfig) -> bool:
+    """Whether the run trains BabyAI-EB's neural agent first (a ``pretrain:`` block and no other model given).
+
+    Such a run's ``backbone.model`` is ``<output_dir>/agent`` (set here when it is null), where the ``agent``
+    stage saves the agent; ``backbone.model=DIR`` runs an agent trained before instead.
+    """
+    if "pretrain" not in cfg:
+        return False
+    own = str(Path(cfg.output_dir) / "agent")
+    if cfg.backbone.model is None:
+        cfg.backbone.model = own
+    return cfg.backbone.model == own
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Raise ``ConfigError`` on any unknown choice or impossible value, naming the valid ones."""
     from losses.reinforce import BASELINES
     from memctrl.envs.babyai import EVAL_EPISODES, SUBSETS
 
-    _choice(cfg.stage, ("all", *STAGES), "stage")
-    _choice(cfg.restart_stage, (None, *STAGES), "restart_stage")
+    _choice(cfg.stage, ("all", "agent", *STAGES) if trains_own_agent(cfg) else ("all", *STAGES), "stage")
+    stages = ("agent", *STAGES) if trains_own_agent(cfg) else STAGES
+    _choice(cfg.restart_stage, (None, *stages), "restart_stage")
     _choice(cfg.env.kind, ENV_KINDS, "env.kind")
     _choice(cfg.backbone.kind, BACKBONE_KINDS, "backbone.kind")
     _choice(cfg.expert.kind, EXPERT_KINDS, "expert.kind")

@@ -28,6 +28,7 @@ STATE_FILE = "state.json"
 # The config keys each stage's artifacts depend on ("-key" leaves a key of a block out). eval has none: each
 # method's result is cached under its own key (memctrl.evaluate.cache_key).
 STAGE_KEYS: dict[str, tuple[str, ...]] = {
+    "agent": ("seed", "pretrain"),
     "expert": ("seed", "subsets", "backbone", "env", "-env.num_envs", "expert", "memory.horizon",
                "checkpoint.expert_chunk"),
     "offline": ("seed", "offline", "expert.labels"),

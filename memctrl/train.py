@@ -47,9 +47,10 @@ from tqdm import tqdm
 from collectors.expert import ExpertBuffer, collect_expert_episodes
 from collectors.online import MemoryEnvFactory, make_online_collector, shutdown_collector
 from losses import MemoryBCELoss, MemoryReinforceLoss
+from memctrl.agent.pretrain import AGENT_DIR, is_finished, pretrain
 from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
-from memctrl.config import offline_heads, validate_config
-from memctrl.errors import run_cli
+from memctrl.config import offline_heads, trains_own_agent, validate_config
+from memctrl.errors import ConfigError, run_cli
 from memctrl.evaluate import evaluate_methods
 from memctrl.factories import (
     log_metrics,
@@ -70,6 +71,8 @@ log = logging.getLogger(__name__)
 
 def stage_files(cfg: DictConfig, stage: str) -> list[str]:
     """What ``restart_stage=<stage>`` discards, relative to the output directory."""
+    if stage == "agent":
+        return ["agent", "pretrain"]
     if stage == "expert":  # not expert/cache: an API expert's cached answers cost money and stay valid
         return ["expert/chunks", "expert/buffer", "expert/texts.jsonl", "expert/stats.json"]
     if stage == "eval":
@@ -78,39 +81,64 @@ def stage_files(cfg: DictConfig, stage: str) -> list[str]:
     return [f"checkpoints/{name}.pt" for name in heads] + [f"heads/{name}" for name in heads]
 
 
+def run_stages(cfg: DictConfig) -> tuple[str, ...]:
+    """The stages of this run: ``agent`` first when the config trains its own agent (a ``pretrain:`` block)."""
+    return ("agent", *STAGES) if trains_own_agent(cfg) else STAGES
+
+
 def stage_inputs(cfg: DictConfig, stage: str) -> dict[str, Path]:
     """The artifacts a stage reads, by name: their hashes are recorded when it finishes."""
     output_dir = Path(cfg.output_dir)
     if stage == "offline":
         return {"expert/buffer": output_dir / "expert" / "buffer"}
+    if stage == "expert" and trains_own_agent(cfg):
+        return {"agent": output_dir / AGENT_DIR / "model.safetensors"}
     if stage == "online" and cfg.online.init != "scratch":
         return {f"heads/{cfg.online.init}": output_dir / "heads" / cfg.online.init}
     return {}
 
 
-def train(cfg: DictConfig) -> dict[str, Any]:
+def train(cfg: DictConfig, *, backbone: Any = None) -> dict[str, Any]:
     """Run the stages named by ``cfg.stage``, resuming whatever ``cfg.output_dir`` already holds.
 
     A finished stage is reused when the settings it depends on and the artifacts it read are unchanged; an
     unfinished one continues from its last checkpoint. Returns the results (empty unless ``eval`` ran).
+
+    Keyword Args:
+        backbone: a frozen agent to use instead of building ``cfg.backbone`` (any ``Backbone``, e.g. your own;
+            one process only: worker processes build theirs from the config).
     """
     validate_config(cfg)
+    if backbone is not None and cfg.collector.num_workers > 1:
+        raise ConfigError(
+            "train(cfg, backbone=...) runs the given agent in this process only, and collector.num_workers > 1 "
+            "would build the configured one in every worker: set collector.num_workers=1"
+        )
     output_dir = Path(cfg.output_dir)
+    all_stages = list(run_stages(cfg))
     with RunLock(output_dir):
         state = RunState(output_dir)
-        stages = list(STAGES) if cfg.stage == "all" else [cfg.stage]
+        stages = all_stages if cfg.stage == "all" else [cfg.stage]
         if cfg.restart_stage:
             for relative in stage_files(cfg, cfg.restart_stage):
                 target = output_dir / relative
                 shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
             state.forget(cfg.restart_stage)
-        state.check_config(cfg, list(STAGES))  # before any work: a stale finished stage stops the run here
+        state.check_config(cfg, all_stages)  # before any work: a stale finished stage stops the run here
         atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        logger = make_logger(cfg, output_dir)
+        if "agent" in stages and not (state.is_done("agent") and is_finished(output_dir / AGENT_DIR)):
+            state.start("agent")  # the agent MemCtrl trains itself, before anything that runs it
+            start = time.perf_counter()
+            pretrain(cfg.pretrain, output_dir, seed=cfg.seed, progress=cfg.progress)
+            state.mark_done("agent", cfg, {})
+            log_metrics(logger, {"time/agent_s": time.perf_counter() - start}, 0)
         torch.manual_seed(cfg.seed)
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
-        backbone = make_backbone(cfg.backbone)
-        logger = make_logger(cfg, output_dir)
+        stages = [stage for stage in stages if stage != "agent"]
+        if backbone is None and stages:
+            backbone = make_backbone(cfg.backbone)
         results: dict[str, Any] = {}
         for stage in stages:
             inputs = stage_inputs(cfg, stage)
@@ -197,7 +225,7 @@ def run_offline(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any) -
                                    label_key=f"label_{rule}", seed=cfg.seed, in_memory=True)  # fmt: skip
         buffer.balance()
         head = MemoryHead(backbone.embedding_dim, hidden_dim=cfg.offline.hidden_dim)
-        loss_module = MemoryBCELoss(make_memory_actor(head))
+        loss_module = MemoryBCELoss(make_memory_actor(head), class_weight="none")  # the sampler balances
         optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.offline.lr)
         checkpoint = output_dir / "checkpoints" / f"{name}.pt"
         first = _resume(checkpoint, "offline", head, optimizer, buffer.generator)

@@ -232,11 +232,19 @@ def test_bad_config_fails_at_start_up_before_writing_anything(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_a_config_error_prints_one_line_and_no_traceback(tmp_path):
-    cmd = [sys.executable, "-m", "memctrl.train", "--config-name", "toy", f"output_dir={tmp_path}", "online.baseline=foo"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env={**os.environ, "HYDRA_FULL_ERROR": "0"})
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["online.baseline=foo"], "error: online.baseline='foo' is not valid"),
+        (["backbone=hf", "backbone.model=/no/such/model"], "error: backbone=hf with backbone.model='/no/such/model'"),
+    ],
+)
+def test_a_config_error_prints_one_line_and_no_traceback(tmp_path, overrides, message):
+    cmd = [sys.executable, "-m", "memctrl.train", "--config-name", "toy", f"output_dir={tmp_path}", *overrides]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "HYDRA_FULL_ERROR": "0"})  # fmt: skip
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines()[-1].startswith("error: online.baseline='foo' is not valid")
+    assert proc.stderr.strip().splitlines()[-1].startswith(message)
     assert "Traceback" not in proc.stderr
 
 

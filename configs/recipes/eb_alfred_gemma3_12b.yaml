@@ -22,6 +22,9 @@ defaults:
   - override /env: eb_alfred
   - override /expert: openai          # GPT-4o (configs/expert/openai.yaml)
 
+backbone:
+  prompt: eb_alfred                 # EmbodiedBench's own prompt text, with its 10 in-context examples
+
 output_dir: outputs/eb_alfred_gemma3_12b
 
 expert:

@@ -24,6 +24,9 @@ defaults:
   - override /env: eb_habitat
   - override /expert: openai          # GPT-4o (configs/expert/openai.yaml)
 
+backbone:
+  prompt: eb_habitat                 # EmbodiedBench's own prompt text, with its 10 in-context examples
+
 output_dir: outputs/eb_habitat_gemma3_12b
 
 expert:

@@ -1,0 +1,58 @@
+"""The agent recipe end to end on its toy variant: the agent stage trains and saves a neural agent, and every
+later stage runs on it through HFBackbone, loaded like any checkpoint."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from memctrl.backbones.hf import HFBackbone
+from memctrl.heads import MemoryHead
+from memctrl.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def agent_toy(out: Path, *overrides: str):
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return compose(config_name="agent_toy", overrides=[f"output_dir={out}", *overrides])
+
+
+@pytest.fixture(scope="module")
+def agent_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("agent")
+    return out, train(agent_toy(out))
+
+
+def test_the_agent_stage_trains_the_agent_that_every_later_stage_runs(agent_run):
+    out, results = agent_run
+    state = json.loads((out / "state.json").read_text())
+    assert list(state["stages"]) == ["agent", "expert", "offline", "online", "eval"]
+    assert state["stages"]["expert"]["inputs"]["agent"]  # the expert stage recorded which agent it embedded with
+    config = (out / "config.yaml").read_text()
+    assert f"model: {out / 'agent'}" in config
+    backbone = HFBackbone(str(out / "agent"), prompt="compact", image_size=56)
+    for name in ("head_paper", "head_hindsight", "head_rl"):
+        assert MemoryHead.from_pretrained(out / "heads" / name).embedding_dim == backbone.embedding_dim
+    assert set(results["methods"]) == {"none", "complete", "rule", "head_paper", "head_hindsight", "head_rl",
+                                       "random1_hindsight"}  # fmt: skip
+
+
+def test_a_rerun_reuses_the_agent_and_every_stage(agent_run):
+    out, results = agent_run
+    weights = out / "agent" / "model.safetensors"
+    before = weights.stat().st_mtime_ns
+    again = train(agent_toy(out))
+    assert weights.stat().st_mtime_ns == before
+    assert again["methods"] == results["methods"]
+
+
+def test_an_agent_trained_before_is_loaded_without_the_agent_stage(agent_run, tmp_path):
+    out, _ = agent_run
+    run = tmp_path / "reuse"
+    train(agent_toy(run, f"backbone.model={out / 'agent'}", "eval.methods=[none,complete]"))
+    assert list(json.loads((run / "state.json").read_text())["stages"]) == ["expert", "offline", "online", "eval"]
+    assert not (run / "agent").exists()
