@@ -52,6 +52,7 @@ class FallibleExpert:
             raise ValueError(f"p_random must lie in [0, 1], got {p_random}")
         self.expert = expert
         self.p_random = p_random
+        self.last_response = ""
         self._rng = np.random.default_rng(seed)
 
     def reset(self, env: Any) -> None:
@@ -59,8 +60,10 @@ class FallibleExpert:
 
     def act(self, env: Any) -> str:
         action = self.expert.act(env)  # always asked, so the expert's own state stays in step with the env
+        self.last_response = self.expert.last_response
         if self._rng.random() < self.p_random:
             skills = list(env.language_skill_set)
+            self.last_response = ""  # a replaced action has no response behind it
             return skills[int(self._rng.integers(len(skills)))]
         return action
 
@@ -225,7 +228,8 @@ def collect_expert_episodes(
         while not done:
             action = expert.act(env)
             observations.append(observation)
-            next_observation, _, done, info = env.step(action)
+            # The raw response lets an EmbodiedBench env end the episode on an empty plan, as EB does.
+            next_observation, _, done, info = env.step(action, reasoning=expert.last_response)
             expert.update(info)
             steps.append(
                 {

@@ -260,3 +260,19 @@ def test_building_an_adapter_leaves_no_files_and_hydra_as_it_was(eb, kind):
         assert GlobalHydra.instance().hydra is hydra
     assert list(eb.run_dir.iterdir()) == [] and Path.cwd() == eb.run_dir
     assert not (eb.package / "eb_habitat" / "data").is_symlink()
+
+
+def test_an_empty_plan_from_the_expert_ends_the_expert_episode(eb):
+    from collectors.expert import FallibleExpert, collect_expert_episodes
+    from memctrl.experts.base import PlanningExpert
+    from tests.fakes import EchoBackbone
+
+    class EmptyPlanExpert(PlanningExpert):
+        def respond(self, observation, instruction, history, action_names):
+            return EMPTY
+
+    env = EBAlfredAdapter("base", resolution=8)
+    expert = FallibleExpert(EmptyPlanExpert(), p_random=0.0)
+    _, rows, stats = collect_expert_episodes(env, expert, EchoBackbone(), num_episodes=1, label_rules=["paper"])
+    assert len(rows) == 1 and stats["success"] == 0.0  # one step: EB's -2 plan ends the episode at once
+    assert rows[0]["action"] == "" and not rows[0]["valid"]

@@ -90,6 +90,8 @@ def test_planner_embeddings_are_taken_with_the_context_each_rule_builds():
 
 def test_fallible_expert_replaces_actions_at_the_configured_rate():
     class Always:
+        last_response = ""
+
         def reset(self, env): ...
         def act(self, env):
             return "turn left"  # noqa: E704
@@ -107,6 +109,8 @@ def test_fallible_expert_replaces_actions_at_the_configured_rate():
 
 def _collect(tmp_path, label_key="label_paper", failing=True):
     class Oracle:
+        last_response = ""
+
         def reset(self, env): ...
         def act(self, env):  # odd episodes end on an invalid action, so they fail
             last = env.t == 2 + env.current_episode_index % 3

@@ -33,6 +33,8 @@ class Expert(Protocol):
         """Start an episode of ``env`` (call after ``env.reset``)."""
         ...
 
+    last_response: str  # the raw response behind the last act ("" for an expert that writes none)
+
     def act(self, env: Any) -> str:
         """The next action name, from ``env.language_skill_set``; ``""`` when there is none to give."""
         ...
@@ -56,6 +58,9 @@ class PlanningExpert:
         self.plan_errors = 0
         self._plan: deque[str] = deque()
         self._pending: tuple[dict[str, Any], str] | None = None
+        # The planner call behind the current plan: what an EmbodiedBench env reads to tell an empty plan
+        # (the episode ends) from an unreadable answer.
+        self.last_response = ""
 
     def respond(
         self,
@@ -76,6 +81,7 @@ class PlanningExpert:
         names = list(env.language_skill_set)
         if not self._plan:
             text = self.respond(env.last_observation, env.episode_language_instruction, self.history, names)
+            self.last_response = text
             self.planner_calls += 1
             self._plan.extend(decode_plan(text, names))
             if not self._plan:

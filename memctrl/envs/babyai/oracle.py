@@ -38,6 +38,8 @@ class OracleExpert:
         1.0
     """
 
+    last_response = ""  # it plans on the true map and writes no response
+
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
