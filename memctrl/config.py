@@ -10,7 +10,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from memctrl.errors import ConfigError
 from memctrl.factories import BACKBONE_KINDS, ENV_KINDS, EXPERT_KINDS
 from memctrl.labels import LABEL_RULES
-from memctrl.methods import METHODS, STAGES, check_methods
+from memctrl.methods import METHODS, STAGES, check_methods, trained_by
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "")
 
@@ -22,8 +22,7 @@ def _choice(value: Any, valid: tuple | list, name: str) -> None:
 
 def offline_heads(cfg: DictConfig) -> list[str]:
     """The heads the offline stage trains: one per label rule in ``expert.labels``."""
-    return [name for name, m in METHODS.items() if m.kind == "head" and m.stage == "offline"
-            and m.labels in cfg.expert.labels]  # fmt: skip
+    return [name for name in trained_by("offline") if METHODS[name].labels in cfg.expert.labels]
 
 
 def trains_own_agent(cfg: DictConfig) -> bool:
@@ -76,11 +75,8 @@ def validate_config(cfg: DictConfig) -> None:
             f"env={cfg.env.kind} supplies neither: use expert.labels=[paper]"
         )
 
-    try:
-        check_methods(list(cfg.eval.methods), babyai=babyai)
-    except ValueError as err:
-        raise ConfigError(str(err)) from None
-    trained = {*offline_heads(cfg), "head_rl"}
+    check_methods(list(cfg.eval.methods), babyai=babyai)
+    trained = {*offline_heads(cfg), *trained_by("online")}
     for name in cfg.eval.methods:
         if METHODS[name].kind == "head" and name not in trained:
             raise ConfigError(

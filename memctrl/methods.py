@@ -17,6 +17,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+from memctrl.errors import ConfigError
+
 STAGES = ("expert", "offline", "online", "eval")
 
 
@@ -67,17 +69,9 @@ RIVALS = ("none", "complete", "novelty", "rule", "random", "random1")
 LEGACY_NAMES = {"head_offline": "head_paper", "random_offline": "random_paper"}
 
 
-def heads() -> list[str]:
-    """Every learned head, in table order."""
-    return [name for name, method in METHODS.items() if method.kind == "head"]
-
-
-def head_for(stage: str, labels: str | None = None) -> str:
-    """The head a stage writes (``labels`` picks the offline one)."""
-    for name, method in METHODS.items():
-        if method.kind == "head" and method.stage == stage and method.labels == labels:
-            return name
-    raise ValueError(f"no head is trained by stage {stage!r} with labels {labels!r}")
+def trained_by(stage: str) -> list[str]:
+    """The heads ``stage`` trains, in table order."""
+    return [name for name, method in METHODS.items() if method.kind == "head" and method.stage == stage]
 
 
 def rivals(head: str) -> dict[str, str]:
@@ -91,19 +85,19 @@ def rivals(head: str) -> dict[str, str]:
 
 
 def check_methods(methods: Sequence[str], *, babyai: bool = True) -> None:
-    """Raise ``ValueError`` on an unknown method, a control without the head it copies, or a BabyAI-only method
+    """Raise ``ConfigError`` on an unknown method, a control without the head it copies, or a BabyAI-only method
     on another env."""
     for name in methods:
         if name not in METHODS:
-            raise ValueError(f"eval.methods has unknown method {name!r}; valid methods: {list(METHODS)}")
+            raise ConfigError(f"eval.methods has unknown method {name!r}; valid methods: {list(METHODS)}")
         method = METHODS[name]
         if method.copies and method.copies not in methods:
-            raise ValueError(
+            raise ConfigError(
                 f"eval.methods has {name!r}, which copies the keep rate of {method.copies!r}: "
                 f"add {method.copies!r} to eval.methods or remove {name!r}"
             )
         if method.babyai_only and not babyai:
-            raise ValueError(
+            raise ConfigError(
                 f"method {name!r} reads which objects each view shows, which only BabyAI-EB supplies; "
                 f"remove it from eval.methods"
             )
@@ -112,11 +106,6 @@ def check_methods(methods: Sequence[str], *, babyai: bool = True) -> None:
 def evaluation_order(methods: Sequence[str]) -> list[str]:
     """``methods`` with every head before the controls that copy its keep rate."""
     return sorted(methods, key=lambda name: METHODS[name].copies is not None)
-
-
-def needed_heads(methods: Sequence[str]) -> list[str]:
-    """The heads that evaluating ``methods`` reads."""
-    return [name for name in heads() if name in methods]
 
 
 def canonical(name: str) -> str:

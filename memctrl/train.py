@@ -62,14 +62,14 @@ from memctrl.factories import (
     needs_images,
 )
 from memctrl.heads import MemoryHead, make_memory_actor
-from memctrl.methods import METHODS, STAGES
+from memctrl.methods import METHODS, STAGES, trained_by
 from memctrl.parallel import run_jobs
 from memctrl.rundir import RunLock, RunState
 
 log = logging.getLogger(__name__)
 
 
-def stage_files(cfg: DictConfig, stage: str) -> list[str]:
+def stage_files(stage: str) -> list[str]:
     """What ``restart_stage=<stage>`` discards, relative to the output directory."""
     if stage == "agent":
         return ["agent", "pretrain"]
@@ -77,8 +77,15 @@ def stage_files(cfg: DictConfig, stage: str) -> list[str]:
         return ["expert/chunks", "expert/buffer", "expert/texts.jsonl", "expert/stats.json"]
     if stage == "eval":
         return ["eval", "results.json", "results.md", "sweep.png"]
-    heads = [name for name, m in METHODS.items() if m.kind == "head" and m.stage == stage]
+    heads = trained_by(stage)
     return [f"checkpoints/{name}.pt" for name in heads] + [f"heads/{name}" for name in heads]
+
+
+def discard(output_dir: Path, stage: str) -> None:
+    """Delete what ``stage`` wrote (``stage_files``), so that it runs afresh."""
+    for relative in stage_files(stage):
+        target = output_dir / relative
+        shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
 
 
 def run_stages(cfg: DictConfig) -> tuple[str, ...]:
@@ -120,9 +127,7 @@ def train(cfg: DictConfig, *, backbone: Any = None) -> dict[str, Any]:
         state = RunState(output_dir)
         stages = all_stages if cfg.stage == "all" else [cfg.stage]
         if cfg.restart_stage:
-            for relative in stage_files(cfg, cfg.restart_stage):
-                target = output_dir / relative
-                shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+            discard(output_dir, cfg.restart_stage)
             state.forget(cfg.restart_stage)
         state.check_config(cfg, all_stages)  # before any work: a stale finished stage stops the run here
         atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
@@ -147,9 +152,7 @@ def train(cfg: DictConfig, *, backbone: Any = None) -> dict[str, Any]:
                 if not changed:
                     continue
                 log.warning("rerunning the %s stage: its inputs %s changed since it ran", stage, changed)
-                for relative in stage_files(cfg, stage):
-                    target = output_dir / relative
-                    shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+                discard(output_dir, stage)
                 state.forget(stage)
             state.start(stage)
             start = time.perf_counter()
