@@ -23,9 +23,8 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
-from memctrl.evaluate import evaluate_gate
+from memctrl.evaluate import control_keep_rate, evaluate_gate
 from memctrl.factories import make_backbone, make_method_gate
-from memctrl.gates import rate_after_first
 from memctrl.methods import METHODS
 
 
@@ -48,12 +47,7 @@ class MeteredBackbone:
 
 def measure(cfg: Any, backbone: Any, method: str, results: dict, episodes: int) -> dict[str, float]:
     spec = METHODS[method]
-    keep_rate = None
-    if spec.copies:
-        source = results["methods"][spec.copies]
-        keep_rate = source["kept_fraction"]
-        if spec.gate == "random_first":
-            keep_rate = rate_after_first(keep_rate, source["steps"])
+    keep_rate = control_keep_rate(method, results["methods"])
     gate = make_method_gate(cfg, method, embedding_dim=backbone.embedding_dim, keep_rate=keep_rate)
     metered = MeteredBackbone(backbone)
     tokens = backbone.prompt_tokens

@@ -39,6 +39,7 @@ from memctrl.methods import METHODS, evaluation_order
 from memctrl.metrics import EpisodeRecord, paired_comparisons, summarize
 from memctrl.parallel import run_jobs
 from memctrl.report import write_results
+from memctrl.rundir import RunLock
 
 log = logging.getLogger(__name__)
 # The config blocks whose values change what an evaluated gate scores.
@@ -79,7 +80,8 @@ def evaluate_methods(
 def cache_key(cfg: DictConfig, method: str, keep_rate: float | None) -> str:
     """A digest of everything that can change ``method``'s evaluation under ``cfg``."""
     spec = METHODS[method]
-    parts: dict[str, Any] = {name: OmegaConf.to_container(cfg, resolve=True)[name] for name in CACHE_BLOCKS}
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    parts: dict[str, Any] = {name: resolved[name] for name in CACHE_BLOCKS}
     parts["eval"] = {key: cfg.eval[key] for key in CACHE_EVAL_KEYS}
     parts["workers"] = cfg.collector.num_workers  # the random controls' draws restart per worker job
     parts["method"] = {"name": method, "gate": spec.gate, "keep_rate": keep_rate}
@@ -95,11 +97,7 @@ def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], output_di
     tag = tag if cfg.eval.split == "eval" else f"{cfg.eval.split}_{tag}"
     out: dict[str, dict] = {}
     for method in evaluation_order(methods):  # a random control copies its head's keep rate: heads go first
-        copies, keep_rate = METHODS[method].copies, None
-        if copies:
-            keep_rate = out[copies]["kept_fraction"]
-            if METHODS[method].gate == "random_first":
-                keep_rate = rate_after_first(keep_rate, out[copies]["steps"])
+        keep_rate = control_keep_rate(method, out)
         key = cache_key(cfg, method, keep_rate)
         path = output_dir / "eval" / tag / f"{method}.json"
         cached = _read_cached(path)
@@ -116,6 +114,19 @@ def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], output_di
         out[method] = summarize(records, cfg.subsets)
         atomic_write_text(path, json.dumps({"key": key, "summary": out[method]}))
     return {m: out[m] for m in methods}
+
+
+def control_keep_rate(method: str, summaries: dict[str, dict]) -> float | None:
+    """The keep probability a random control plays at, from the summary of the head it copies (its kept fraction,
+    lowered by ``rate_after_first`` for the steps after the first when the control always keeps the first);
+    ``None`` for a method that copies no head."""
+    spec = METHODS[method]
+    if spec.copies is None:
+        return None
+    source = summaries[spec.copies]
+    if spec.gate == "random_first":
+        return rate_after_first(source["kept_fraction"], source["steps"])
+    return source["kept_fraction"]
 
 
 def _read_cached(path: Path) -> dict | None:
@@ -226,12 +237,15 @@ def play_episodes(
 
 
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
-    """The standalone evaluation: ``evaluate_methods`` into ``<output_dir>/evaluate[_<split>]``."""
+    """The standalone evaluation: ``evaluate_methods`` into ``<output_dir>/evaluate[_<split>]``, holding the run
+    directory's lock as ``train`` does (it writes the run's evaluation cache)."""
     from memctrl.config import validate_config
 
     validate_config(cfg)
+    output_dir = Path(cfg.output_dir)
     split = cfg.eval.split
-    return evaluate_methods(cfg, report_dir=Path(cfg.output_dir) / ("evaluate" if split == "eval" else f"evaluate_{split}"))
+    with RunLock(output_dir):
+        return evaluate_methods(cfg, report_dir=output_dir / ("evaluate" if split == "eval" else f"evaluate_{split}"))
 
 
 @hydra.main(config_path="pkg://configs", config_name="default", version_base="1.3")

@@ -38,6 +38,7 @@ from omegaconf import DictConfig
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memctrl.errors import run_cli
+from memctrl.evaluate import control_keep_rate
 from memctrl.factories import make_backbone, make_memory_env, make_method_gate
 from memctrl.methods import METHODS
 from memctrl.report import plot_sweep
@@ -223,13 +224,12 @@ class _RecordingEnv:
 
 
 def _gate_policy(cfg: DictConfig, gate: str, *, embedding_dim: int, results: dict[str, Any]) -> Any:
-    """The policy for method ``gate`` as ``memctrl.evaluate`` runs it; a random control keeps at its head's kept
-    fraction in ``results`` (``results.json``) when it is there, else at 0.5."""
-    copies = METHODS[gate].copies
-    source = results.get("methods", {}).get(copies, {}) if copies else {}
-    return make_method_gate(
-        cfg, gate, embedding_dim=embedding_dim, keep_rate=source.get("kept_fraction", 0.5)
-    )
+    """The policy for method ``gate`` as ``memctrl.evaluate`` runs it; a random control keeps at the rate
+    ``control_keep_rate`` gives from its head's summary in ``results`` (``results.json``) when it is there, else
+    at 0.5."""
+    summaries = results.get("methods", {})
+    keep_rate = control_keep_rate(gate, summaries) if METHODS[gate].copies in summaries else 0.5
+    return make_method_gate(cfg, gate, embedding_dim=embedding_dim, keep_rate=keep_rate)
 
 
 def play_episode(

@@ -131,6 +131,7 @@ class MemoryControlEnv(EnvBase):
         dim = backbone.embedding_dim
         self._observations: list[dict[str, Any] | None] = [None] * batch
         self._responses: list[str] = [EMPTY_PLAN] * batch
+        self._actions: list[str] = [EMPTY_PLAN] * batch  # each response decoded by name, once, in _refresh
         # The current observation of every sub-episode: the embedding as one tensor, the rest as Python lists
         # (per-row writes into tensors cost more than the planner's whole step); _output packs them.
         self._embedding = torch.zeros(batch, dim)  # (B, D)
@@ -198,8 +199,7 @@ class MemoryControlEnv(EnvBase):
         running = []
         for k in range(batch):
             env, bank, observation = self.envs[k], self.banks[k], self._observations[k]
-            plan = decode_plan(self._responses[k], list(env.language_skill_set))
-            action = plan[0] if plan else EMPTY_PLAN
+            action = self._actions[k]
             context = [entry.observation for entry in bank.context()] if self.memory_rule else None
             next_observation, env_reward, env_done, info = env.step(
                 action, reasoning=self._responses[k], context=context
@@ -291,7 +291,8 @@ class MemoryControlEnv(EnvBase):
             self._max_similarity[k] = float((kept @ units[row]).max()) if kept.shape[0] else -1.0
             self._descriptions[k] = observations[row].get("description", "")
             plan = decode_plan(responses[row], actions[row])
-            self._rule_keep[k] = float(keep_rule(observations[row], contexts[row], plan[0] if plan else "",
+            self._actions[k] = plan[0] if plan else EMPTY_PLAN
+            self._rule_keep[k] = float(keep_rule(observations[row], contexts[row], self._actions[k],
                                                  first=bool(self._first_step[k])))  # fmt: skip
         if self.ask_agent_keep:  # μ_Simple: one more batched agent call, asking whether to keep
             keeps = self.backbone.should_keep_batch(observations, instructions, contexts)
