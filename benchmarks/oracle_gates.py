@@ -31,6 +31,7 @@ from omegaconf import DictConfig
 from memctrl.backbones import decode_plan
 from memctrl.envs.memory_env import EMPTY_PLAN
 from memctrl.factories import make_backbone, make_embodied_env
+from memctrl.labels import changes_unseen
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
@@ -38,7 +39,7 @@ Gate = Callable[[Any, dict, str, list, str, dict], bool]  # (planner, obs, instr
 
 
 def _changes_unseen(action: str, info: dict) -> bool:
-    return bool(info["last_action_success"]) and action.startswith(("go through the ", "put down"))
+    return changes_unseen({"valid": bool(info["last_action_success"]), "action": action})
 
 
 GATES: dict[str, Gate] = {

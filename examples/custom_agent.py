@@ -37,6 +37,7 @@ from hydra import compose, initialize_config_dir
 
 from collectors.online import make_online_collector, shutdown_collector
 from losses import MemoryReinforceLoss
+from memctrl.backbones.base import Backbone
 from memctrl.backbones.decoding import decode_plan
 from memctrl.envs.babyai import BabyAIEBEnv
 from memctrl.evaluate import evaluate_gate
@@ -54,7 +55,7 @@ _DOOR = re.compile(
 )  # a door in a description, its state, if next
 
 
-class KeywordAgent:
+class KeywordAgent(Backbone):
     """A frozen agent that matches words: the first object the instruction names is its goal.
 
     Acting: when the goal is ahead one step away, it picks it up or opens it (as the instruction's verb says; a
@@ -129,16 +130,6 @@ class KeywordAgent:
         """μ_Simple: keep a view that shows something the instruction names."""
         shown = observation.get("description", "").lower()
         return any(name in shown for name in _named_objects(instruction))
-
-    def should_keep_batch(
-        self,
-        observations: Sequence[dict[str, Any]],
-        instructions: Sequence[str],
-        contexts: Sequence[Sequence[MemoryEntry]],
-    ) -> list[bool]:
-        return [
-            self.should_keep(o, i, c) for o, i, c in zip(observations, instructions, contexts, strict=True)
-        ]
 
     def reseed(self, seed: int) -> None:
         pass  # deterministic: no sampling randomness to restart

@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict.nn import TensorDictModuleBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from memctrl.backbones.base import Backbone
 from memctrl.envs.memory_env import MemoryControlEnv
+from memctrl.evaluate import play_episodes
 from memctrl.gates import make_gate
 from memctrl.memory import MemoryEntry
 
@@ -150,7 +150,7 @@ class ColourCorridorEnv:
         return {"head_rgb": image, "description": text, "objects": objects, "env_step": self.env_step}
 
 
-class CueAgent:
+class CueAgent(Backbone):
     """A rule agent with the ``Backbone`` protocol: walk to the doors, take the one of the ball's colour.
 
     It knows the ball's colour only if the current view or a memory entry's description shows the ball; without
@@ -209,37 +209,8 @@ class CueAgent:
     ) -> bool:
         return " ball " in observation["description"]  # μ_Simple: the agent knows the ball matters
 
-    def should_keep_batch(
-        self,
-        observations: Sequence[dict[str, Any]],
-        instructions: Sequence[str],
-        contexts: Sequence[Sequence[MemoryEntry]],
-    ) -> list[bool]:
-        return [
-            self.should_keep(o, i, c) for o, i, c in zip(observations, instructions, contexts, strict=True)
-        ]
-
     def reseed(self, seed: int) -> None:
         pass  # deterministic
-
-
-def play(env: MemoryControlEnv, gate: TensorDictModuleBase, num_episodes: int) -> dict[int, bool]:
-    """Play episodes ``0 .. num_episodes - 1`` with ``gate`` deciding b; returns each one's success.
-
-    ``memctrl.evaluate.evaluate_gate`` builds its env from the config's ``env.kind``, so a custom env is played
-    with this small loop, the same one: step every sub-episode, record each episode the first time it ends.
-    """
-    success: dict[int, bool] = {}
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.reset()
-        while len(success) < num_episodes:
-            td, td_next = env.step_and_maybe_reset(gate(td))
-            for k in td["next", "done"].reshape(-1).nonzero().reshape(-1).tolist():
-                index = int(td["episode_index"][k])
-                if index < num_episodes:
-                    success.setdefault(index, bool(td["next", "task_success"][k] > 0.5))
-            td = td_next
-    return success
 
 
 def main(num_episodes: int = 60, num_envs: int = 10, horizon: int | None = None) -> dict[str, float]:
@@ -252,9 +223,9 @@ def main(num_episodes: int = 60, num_envs: int = 10, horizon: int | None = None)
     for name in ("none", "complete"):
         envs = [ColourCorridorEnv(number_of_episodes=num_episodes) for _ in range(num_envs)]
         env = MemoryControlEnv(envs, CueAgent(), horizon=horizon, episodes="sequential")
-        success = play(env, make_gate(name), num_episodes)
-        out[name] = sum(success.values()) / len(success)
-        print(f"{name:>8} memory: success {out[name]:.2f} over {len(success)} corridors")
+        records = play_episodes(env, make_gate(name), "corridor", num_episodes)  # evaluate_gate's own loop
+        out[name] = sum(r.success for r in records) / len(records)
+        print(f"{name:>8} memory: success {out[name]:.2f} over {len(records)} corridors")
     return out
 
 

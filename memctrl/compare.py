@@ -26,6 +26,7 @@ from memctrl.checkpoint import atomic_write_text
 from memctrl.methods import canonical
 from memctrl.metrics import paired_comparisons
 from memctrl.report import paired_table
+from memctrl.rundir import flatten, is_under
 
 # Config keys that may differ between runs being pooled: the seed itself, where the run wrote, how it ran, and
 # the horizon sweep (extra columns, not the main table).
@@ -49,9 +50,9 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
         # Runs made before the method rename name head_paper "head_offline": read them under today's names.
         run["methods"] = {canonical(name): value for name, value in run.get("methods", {}).items()}
         runs.append(run)
-    first = _flat(runs[0].get("config", {}))
+    first = flatten(runs[0].get("config", {}))
     for path, run in zip(paths[1:], runs[1:], strict=True):
-        config = _flat(run.get("config", {}))
+        config = flatten(run.get("config", {}))
         differ = sorted(
             k for k in first.keys() | config.keys() if not _free(k) and first.get(k) != config.get(k)
         )
@@ -106,19 +107,8 @@ def main(argv: list[str] | None = None) -> None:
         atomic_write_text(args.out, text + "\n")
 
 
-def _flat(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for key, value in config.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{name}."))
-        else:
-            out[name] = value
-    return out
-
-
 def _free(key: str) -> bool:
-    return any(key == free or key.startswith(free + ".") for free in FREE_KEYS)
+    return any(is_under(key, free) for free in FREE_KEYS)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from memctrl.heads import MemoryHead, make_memory_actor
+from memctrl.labels import UNSEEN_EFFECT_SKILLS
 from memctrl.memory import MemoryEntry
 
 GATES = ("none", "complete", "simple", "head", "random", "random_first", "novelty", "rule")
@@ -37,7 +38,7 @@ def keep_rule(observation: dict[str, Any], context: Sequence[MemoryEntry], actio
     """
     shown = {obj["name"] for entry in context for obj in entry.observation.get("objects", ())}
     new = any(obj["name"] not in shown for obj in observation.get("objects", ()))
-    return first or new or action.startswith(("go through the ", "put down"))
+    return first or new or action.startswith(UNSEEN_EFFECT_SKILLS)
 
 
 class _Constant(nn.Module):

@@ -20,6 +20,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 LABEL_RULES = ("paper", "hindsight")
+# Skills whose effect no later view shows (a door passed, an object put down): memory is their only record.
+UNSEEN_EFFECT_SKILLS = ("go through the ", "put down")
 
 # One step of an expert episode: ``visible`` (names in view), ``action``, ``valid``, ``progress`` (whether the
 # action raised ``task_progress``).
@@ -65,7 +67,7 @@ def hindsight_labels(
 
 def changes_unseen(step: Step) -> bool:
     """A valid step whose effect later observations do not show: passing a door, putting an object down."""
-    return step["valid"] and step["action"].startswith(("go through the ", "put down"))
+    return step["valid"] and step["action"].startswith(UNSEEN_EFFECT_SKILLS)
 
 
 def _names(instruction: str, name: str) -> bool:

@@ -80,11 +80,11 @@ class RunLock:
 
 def stage_config(cfg: DictConfig, stage: str) -> dict[str, Any]:
     """The resolved values of the keys ``stage`` depends on, flat (``"online.lr": 1e-4``)."""
-    flat = _flat(OmegaConf.to_container(cfg, resolve=True))
+    flat = flatten(OmegaConf.to_container(cfg, resolve=True))
     include = [k for k in STAGE_KEYS[stage] if not k.startswith("-")]
     exclude = [k[1:] for k in STAGE_KEYS[stage] if k.startswith("-")]
     return {key: value for key, value in flat.items()
-            if any(_under(key, k) for k in include) and not any(_under(key, k) for k in exclude)}  # fmt: skip
+            if any(is_under(key, k) for k in include) and not any(is_under(key, k) for k in exclude)}  # fmt: skip
 
 
 def digest(path: Path) -> str | None:
@@ -157,14 +157,16 @@ class RunState:
         atomic_write_text(self.path, json.dumps(state, indent=1, default=str))
 
 
-def _under(key: str, prefix: str) -> bool:
+def is_under(key: str, prefix: str) -> bool:
+    """Whether the flat key ``key`` is ``prefix`` or lies in the block ``prefix`` (``"online.lr"`` in ``"online"``)."""
     return key == prefix or key.startswith(prefix + ".")
 
 
-def _flat(tree: Any, prefix: str = "") -> dict[str, Any]:
+def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+    """A resolved config container as flat dotted keys (``{"online": {"lr": 1e-4}}`` -> ``{"online.lr": 1e-4}``)."""
     if not isinstance(tree, dict):
         return {prefix: tree}
     out: dict[str, Any] = {}
     for name, value in tree.items():
-        out.update(_flat(value, f"{prefix}.{name}" if prefix else name))
+        out.update(flatten(value, f"{prefix}.{name}" if prefix else name))
     return out

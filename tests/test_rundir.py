@@ -14,6 +14,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from memctrl.checkpoint import CheckpointError
+from memctrl.evaluate import evaluate
 from memctrl.rundir import RunLock, RunLockedError, StaleStageError, stage_config
 from memctrl.train import train
 
@@ -69,6 +70,8 @@ def test_a_second_process_on_the_same_directory_refuses_to_start(finished):
     assert f"in use by another process (PID {os.getpid()}" in proc.stderr and "Traceback" not in proc.stderr
     with pytest.raises(RunLockedError), RunLock(finished), RunLock(finished):
         pass
+    with RunLock(finished), pytest.raises(RunLockedError):  # the standalone evaluation writes the run too
+        evaluate(toy(finished))
 
 
 def test_a_lock_left_by_a_killed_process_does_not_block(tmp_path):

@@ -77,8 +77,9 @@ class Backbone(Protocol):
         instructions: Sequence[str],
         contexts: Sequence[Sequence[MemoryEntry]],
     ) -> list[bool]:
-        """``should_keep`` for B episodes (one batched call for a real MLLM)."""
-        ...
+        """``should_keep`` for B episodes (one batched call for a real MLLM). A class that subclasses
+        ``Backbone`` inherits this one, which asks episode by episode."""
+        return [self.should_keep(o, i, c) for o, i, c in zip(observations, instructions, contexts, strict=True)]
 
     def reseed(self, seed: int) -> None:
         """Restart the agent's sampling randomness (each gate is evaluated under the same random numbers)."""

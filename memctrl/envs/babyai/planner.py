@@ -16,12 +16,13 @@ from typing import Any
 
 import torch
 
+from memctrl.backbones.base import Backbone
 from memctrl.envs.babyai.encoder import ObservationEncoder
 from memctrl.envs.babyai.planner_policy import ContextPlanner, PlannerConfig
 from memctrl.memory import MemoryEntry
 
 
-class PlannerBackbone:
+class PlannerBackbone(Backbone):
     """The ``Backbone`` protocol over ``ContextPlanner`` + ``ObservationEncoder``.
 
     Keyword Args:
@@ -91,16 +92,6 @@ class PlannerBackbone:
         self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
     ) -> bool:
         return self.planner.should_keep(observation, instruction, list(context))
-
-    def should_keep_batch(
-        self,
-        observations: Sequence[dict[str, Any]],
-        instructions: Sequence[str],
-        contexts: Sequence[Sequence[MemoryEntry]],
-    ) -> list[bool]:
-        return [
-            self.should_keep(o, i, c) for o, i, c in zip(observations, instructions, contexts, strict=True)
-        ]
 
     def reseed(self, seed: int) -> None:
         self.planner = ContextPlanner(replace(self.planner.config, seed=seed))
