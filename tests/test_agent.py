@@ -98,6 +98,38 @@ def test_the_teacher_sees_only_the_context_its_memory_policy_built():
     assert set(MEMORY_POLICIES) == {"complete", "none", "random", "rule"}
 
 
+def test_with_an_actor_the_agent_plays_and_the_teacher_only_labels():
+    """DAgger: every executed action is the actor's (the complete memory records what was executed), while each
+    demonstration's label is the teacher's action in the state the actor reached."""
+    env = BabyAIEBEnv("base", split="train", resolution=56)
+    shown = []
+
+    def actor(observation, instruction, context, names):
+        shown.append((observation["env_step"], len(context)))
+        return "turn left"
+
+    demos = demonstrations(
+        env, 5, policy="complete", rate=1.0, horizon=None, action_noise=1.0, rng=np.random.default_rng(0),
+        actor=actor,
+    )  # fmt: skip
+    assert len(shown) == len(demos) > 1  # the actor chose every step, and action_noise did not replace it
+    assert [entry.action for entry in demos[-1].context] == ["turn left"] * (len(demos) - 1)
+    assert [step for step, _ in shown] == [demo.observation["env_step"] for demo in demos]
+    labels = {demo.action for demo in demos}
+    assert labels <= set(demos[0].action_names) and labels != {"turn left"}  # the teacher would not spin
+
+
+def test_dagger_pretraining_plays_the_agent_it_is_training(tmp_path):
+    pretrain(toy_config(steps=6, dagger_share=1.0, dagger_start=0.5), tmp_path, seed=0, progress=False)
+    summary = json.loads((tmp_path / AGENT_DIR / SUMMARY).read_text())
+    # Chunks are 6 steps in the toy: the first chunk (step 0) is the teacher's, DAgger starts at half the budget.
+    assert summary["dagger_from_step"] is None
+    pretrain(toy_config(steps=12, dagger_share=1.0, dagger_start=0.5), tmp_path / "b", seed=0, progress=False)
+    summary = json.loads((tmp_path / "b" / AGENT_DIR / SUMMARY).read_text())
+    assert summary["dagger_from_step"] == 6 and summary["steps"] == 12
+    assert (tmp_path / "b" / WORK_DIR / "dagger_agent" / "config.json").is_file()
+
+
 def test_rule_keeps_the_first_step_new_objects_and_door_passages():
     seen = {"objects": [{"name": "red ball"}]}
     first = MemoryEntry({"objects": []}, "turn left", "", step=0)

@@ -26,6 +26,9 @@ max_new_tokens: 16                    # tokens; the compact answer is about 11
 horizons: [2, 4, 8, null]             # context horizons drawn per episode (null = unlimited)
 random_rates: [0.25, 0.5, 0.75]       # keep rates of the "random" memory policy, drawn per episode
 action_noise: 0.1                     # chance per step of executing a random action (the label stays the teacher's)
+dagger_share: 0.0                     # DAgger: share of episodes the agent itself plays, the teacher labelling
+                                      # (0.0 = plain behaviour cloning)
+dagger_start: 0.5                     # fraction of the budget (steps or time) spent before DAgger episodes begin
 vocab_episodes: 100                   # train episodes per subset whose prompts the vocabulary is collected from
 
 model:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from memctrl.agent.teacher import MEMORY_POLICIES, Demonstration, demonstrations
+from memctrl.agent.teacher import MEMORY_POLICIES, Actor, Demonstration, demonstrations
 from memctrl.agent.tokenizer import ASSISTANT, END
 from memctrl.backbones import prompts
 from memctrl.backbones.hf import resize_image
@@ -25,11 +25,14 @@ from memctrl.envs.babyai.env import TRAIN_EPISODES
 IGNORE = -100  # label of a token the loss skips
 
 
-def draw_chunk(cfg: Any, envs: dict[str, BabyAIEBEnv], seed: int, chunk: int) -> list[list[Demonstration]]:
+def draw_chunk(
+    cfg: Any, envs: dict[str, BabyAIEBEnv], seed: int, chunk: int, actor: Actor | None = None
+) -> list[list[Demonstration]]:
     """Chunk ``chunk``'s ``cfg.steps_per_chunk`` batches of ``cfg.batch_size`` demonstrations.
 
     Episodes (subset, train index, memory policy, horizon) are drawn until the chunk is full; its rows are grouped
-    by context length so a batch pads little, and the batches are shuffled.
+    by context length so a batch pads little, and the batches are shuffled. With an ``actor`` (the agent being
+    trained), each episode is played by it with chance ``cfg.dagger_share`` and labelled by the teacher (DAgger).
     """
     rng = np.random.default_rng([seed, chunk])
     need = cfg.steps_per_chunk * cfg.batch_size
@@ -39,9 +42,10 @@ def draw_chunk(cfg: Any, envs: dict[str, BabyAIEBEnv], seed: int, chunk: int) ->
         policy = MEMORY_POLICIES[int(rng.integers(len(MEMORY_POLICIES)))]
         horizon = cfg.horizons[int(rng.integers(len(cfg.horizons)))]
         rate = float(rng.choice(cfg.random_rates))
+        player = actor if actor is not None and rng.random() < cfg.dagger_share else None
         rows += demonstrations(
             envs[subset], int(rng.integers(TRAIN_EPISODES)), policy=policy, rate=rate, horizon=horizon,
-            action_noise=cfg.action_noise, rng=rng,
+            action_noise=cfg.action_noise, rng=rng, actor=player,
         )  # fmt: skip
     order = rng.permutation(len(rows))[:need]
     order = sorted(order, key=lambda i: len(rows[i].context))

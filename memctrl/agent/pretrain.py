@@ -31,8 +31,11 @@ from transformers.utils import logging as hf_logging
 from memctrl.agent import data
 from memctrl.agent.model import build_agent, parameter_count
 from memctrl.agent.play import SUMMARY, success_rates
+from memctrl.agent.teacher import Actor
 from memctrl.agent.tokenizer import build_tokenizer
+from memctrl.backbones.decoding import decode_plan
 from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
+from memctrl.envs.memory_env import EMPTY_PLAN
 
 AGENT_DIR, WORK_DIR = "agent", "pretrain"
 STAGE = "pretrain"
@@ -103,14 +106,20 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         f"[pretrain] agent: {parameter_count(model) / 1e6:.2f} M parameters, vocabulary {len(processor.tokenizer)}"
     )
     envs = data.train_envs(cfg.image_size)
-    start, chunk_index, chunk = time.perf_counter() - elapsed, -1, []
+    start, chunk_index, chunk, dagger_from = time.perf_counter() - elapsed, -1, [], None
     bar = tqdm(total=cfg.steps, initial=step, desc="pretrain agent", disable=not progress, dynamic_ncols=True)
     model.train()
     limit = 60 * cfg.time_limit_min if cfg.time_limit_min else math.inf  # s
     while step < cfg.steps and (time.perf_counter() - start) < limit:
         if step // cfg.steps_per_chunk != chunk_index:
             chunk_index = step // cfg.steps_per_chunk
-            chunk = data.draw_chunk(cfg, envs, seed, chunk_index)
+            budget_used = max(step / cfg.steps, (time.perf_counter() - start) / limit)
+            actor = None
+            if cfg.dagger_share and budget_used >= cfg.dagger_start:
+                actor = _actor(model, processor, cfg, work)
+                dagger_from = step if dagger_from is None else dagger_from
+            chunk = data.draw_chunk(cfg, envs, seed, chunk_index, actor)
+            model.train()
         batch = data.encode(processor, chunk[step % cfg.steps_per_chunk], cfg)
         for group in optimizer.param_groups:
             group["lr"] = _learning_rate(cfg, step, (time.perf_counter() - start) / limit)
@@ -141,6 +150,7 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         "loss_last": _mean(losses[-cfg.report_window :]),
         "val_success_complete_h8": final,
         "val_history": history,
+        "dagger_from_step": dagger_from,  # the first step whose chunk the agent played (None: no DAgger this run)
         "backbone": agent_backbone_kwargs(cfg),
     }
     staging = output_dir / f".{AGENT_DIR}.tmp"
@@ -161,6 +171,23 @@ def _learning_rate(cfg: Any, step: int, time_used: float) -> float:
         return cfg.lr * (step + 1) / cfg.warmup_steps
     progress = max((step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps), time_used)
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _actor(model, processor, cfg: Any, work: Path) -> Actor:
+    """The agent as it is now, as a DAgger actor: a saved copy played through ``HFBackbone`` (greedy), its answer
+    decoded by name; an unreadable answer is the empty plan, an invalid action, as in ``MemoryControlEnv``."""
+    from memctrl.backbones.hf import HFBackbone
+
+    snapshot = work / "dagger_agent"
+    _save_dir(model, snapshot)
+    processor.save_pretrained(snapshot)
+    backbone = HFBackbone(str(snapshot), **agent_backbone_kwargs(cfg))
+
+    def act(observation, instruction, context, action_names) -> str:
+        plan = decode_plan(backbone.act(observation, instruction, context, action_names), action_names)
+        return plan[0] if plan else EMPTY_PLAN
+
+    return act
 
 
 def _validate(model, processor, cfg: Any, work: Path, step: int, seed: int) -> dict[str, Any]:

@@ -10,12 +10,14 @@ Contexts come from a memory policy drawn per episode (:data:`MEMORY_POLICIES`), 
 (``None`` is unlimited); a finite horizon over ``complete`` is a sliding window. The agent thus sees contexts
 from no single gate. ``action_noise`` executes a random action instead of the teacher's with that chance while
 the label stays the teacher's (DART, Laskey et al. 2017): the demonstrations then cover the recoveries from
-mistakes the agent will make. BabyAI-EB's memory rule is on throughout.
+mistakes the agent will make. With an ``actor`` (DAgger, Ross et al. 2011) the agent itself chooses every executed
+action and the teacher only labels the states the agent reaches, so the agent learns to recover from its own
+mistakes rather than from random ones. BabyAI-EB's memory rule is on throughout.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,6 +29,9 @@ from memctrl.memory import MemoryBank, MemoryEntry, update_memory
 # complete: keep every step; none: keep nothing; random: keep each step with a rate drawn per episode;
 # rule: keep the first step, any view showing an object the context does not, and every go-through or put-down.
 MEMORY_POLICIES = ("complete", "none", "random", "rule")
+
+# An agent that picks the executed action: (observation, instruction, context, action names) -> action name.
+Actor = Callable[[dict[str, Any], str, Sequence[MemoryEntry], Sequence[str]], str]
 
 
 @dataclass
@@ -73,6 +78,7 @@ def demonstrations(
     horizon: int | None,
     action_noise: float,
     rng: np.random.Generator,
+    actor: Actor | None = None,
 ) -> list[Demonstration]:
     """Play one episode with the teacher under ``policy``; every step it took is one demonstration.
 
@@ -85,6 +91,7 @@ def demonstrations(
         horizon: the most entries in the context (``None``: unlimited).
         action_noise: chance per step of executing a random action instead of the teacher's (label unchanged).
         rng: drives the policy, the noise and the teacher's exploration.
+        actor: if given, it chooses every executed action (no ``action_noise``) and the teacher only labels.
     """
     if policy not in MEMORY_POLICIES:
         raise ValueError(f"memory policy {policy!r} is not one of {MEMORY_POLICIES}")
@@ -98,7 +105,10 @@ def demonstrations(
         context = bank.context()
         action = teacher.act(observation, instruction, context, names)["executable_plan"][0]["action_name"]
         out.append(Demonstration(observation, instruction, context, names, action))
-        executed = str(rng.choice(names)) if rng.random() < action_noise else action
+        if actor is not None:
+            executed = actor(observation, instruction, context, names)
+        else:
+            executed = str(rng.choice(names)) if rng.random() < action_noise else action
         next_observation, _, done, info = env.step(executed, context=[e.observation for e in context])
         entry = MemoryEntry(
             observation, executed, info["env_feedback"], step=int(observation["env_step"]),
