@@ -2,17 +2,21 @@
 
 It keeps what the adapters rely on and nothing of the simulators: the constructor signatures and ``ValidEvalSets``
 asserts (ALFRED spells ``spatial``, Habitat ``spatial_relationship``; Habitat's default ``'train'`` fails); the
-old-gym 4-tuple ``step`` and the info keys, Habitat's 1-tuple ``episode_elapsed_seconds`` included; ALFRED's
-``type(action) == int`` / ``str`` dispatch and its ``assert False`` on an unknown action string; Habitat's
-int-only ``language_skill_set[action]``; ALFRED's per-episode instance actions appended on ``reset``; the 30-step
-and 10-invalid limits; ``_current_episode_num`` (ALFRED plays ``dataset[_current_episode_num]``; Habitat plays the
-habitat iterator's next episode unless ``current_episode`` was set, as ``habitat.Env`` does). Habitat's iterator
-orders episodes as habitat-lab v0.3.0's (and EmbodiedBench's ``CustomEpisodeIterator``) does with habitat's
-defaults: ``random.seed(100)``, ``random.shuffle`` of ``dataset.episodes`` in place, then a stable grouping by
-scene; ``habitat.Env`` takes the first episode at construction. The side effects are EmbodiedBench's too: importing
-either env module imports ``embodiedbench.main``, which links ``data`` into the working directory, and
-``EBHabEnv.__init__`` clears Hydra's global state. ``step_failures`` makes the next ``step`` calls raise, as a
-Unity or habitat-sim crash does (after the step counter moved, as in EmbodiedBench).
+old-gym 4-tuple ``step`` and the info keys; ``episode_elapsed_seconds`` as each env returns it (ALFRED a float,
+Habitat a 1-tuple, from a trailing comma in ``EBHabEnv.step``) and ``_episode_start_time``, which the evaluator
+reads after a ``-1`` / ``-2`` plan; ALFRED's ``type(action) == int`` / ``str`` dispatch and its ``assert False``
+on an unknown action string; Habitat's int-only ``language_skill_set[action]``; ALFRED's per-episode instance
+actions appended on ``reset``; the 30-step and 10-invalid limits; ``_current_episode_num`` (ALFRED plays
+``dataset[_current_episode_num]``; Habitat plays the habitat iterator's next episode unless ``current_episode``
+was set, as ``habitat.Env`` does). Habitat's iterator orders episodes as habitat-lab v0.3.0's (and EmbodiedBench's
+``CustomEpisodeIterator``) does with habitat's defaults, seeded with the composed config's ``habitat.seed`` (100):
+``random.seed(100)``, ``random.shuffle`` of ``dataset.episodes`` in place, then a stable grouping by scene;
+``habitat.Env`` takes the first episode at construction (``tests/fake_habitat.py``). The side effects are
+EmbodiedBench's too: importing either env module imports ``embodiedbench.main``, which links ``data`` into the
+working directory, and ``EBHabEnv.__init__`` clears Hydra's global state, then calls (the double of)
+``habitat.get_config``, which registers habitat's Hydra search-path plugin and sets Hydra's version base.
+``step_failures`` makes the next ``step`` calls raise, as a Unity or habitat-sim crash does (after the step
+counter moved, as in EmbodiedBench).
 
 A task is a goal sequence of action names: an action succeeds iff it is the next goal action or a ``find`` /
 ``navigate`` action; progress is the fraction of the goal done. ``install`` writes an importable ``embodiedbench`` package
@@ -24,13 +28,17 @@ from __future__ import annotations
 
 import importlib
 import pickle
-import random
 import sys
 import time
+from collections import defaultdict
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+from hydra.core.plugins import Plugins
+from hydra.version import VersionBase
+
+from tests import fake_habitat
 
 ALFRED_EVAL_SETS = [
     "base",
@@ -72,7 +80,7 @@ HABITAT_TASKS = [
     ("Put the apple on table 1.", ["navigate to the sofa", "pick up the apple", "navigate to the table 1",
                                    "place at the table 1"], "apt_2"),
 ]  # fmt: skip
-HABITAT_SEED = 100  # habitat's `habitat.seed`, which habitat.Env hands to the episode iterator
+HABITAT_CONFIG_PATH = ""  # EBHabEnv's config/task/language_rearrangement.yaml; set by `install`
 ALFRED_PREFIXES = (
     "find ",
     "pick up ",
@@ -123,6 +131,7 @@ class EBAlfEnv:
         self._max_episode_steps = 30
         self._cur_invalid_actions = 0
         self._max_invalid_actions = 10
+        self._episode_start_time = 0  # as EmbodiedBench's __init__; reset() sets it
         self.episode_language_instruction = ""
         self.language_skill_set = list(ALFRED_GLOBAL_ACTIONS)
         self.step_calls: list = []  # what the adapter handed to step()
@@ -198,50 +207,11 @@ class EBAlfEnv:
         self.closed = True
 
 
-class _EpisodeIterator:
-    """habitat's ``EpisodeIterator`` with habitat's default options: shuffle in place, then group by scene."""
-
-    def __init__(self, episodes: list, seed: int) -> None:
-        random.seed(seed)
-        random.shuffle(episodes)  # the dataset's own list: EBHabEnv's dataset.episodes is shuffled too
-        scenes: dict[str, int] = {}
-        for episode in episodes:
-            scenes.setdefault(episode.scene_id, len(scenes))
-        self.episodes = sorted(episodes, key=lambda e: scenes[e.scene_id])
-        self._iterator = iter(self.episodes)
-
-    def __next__(self):
-        return next(self._iterator)
-
-
-class _HabitatEnv:
-    """``habitat.Env``'s episode API: ``episode_iterator``, the ``current_episode`` setter, ``reset``."""
-
-    def __init__(self, episodes: list) -> None:
-        self.episode_iterator = _EpisodeIterator(episodes, HABITAT_SEED)
-        self.current_episode = next(self.episode_iterator)  # habitat.Env loads its first episode here
-
-    @property
-    def current_episode(self):
-        return self._current
-
-    @current_episode.setter
-    def current_episode(self, episode) -> None:
-        self._current = episode
-        self._from_iterator_on_reset = False  # habitat: `_episode_from_iter_on_reset = False`
-
-    def reset(self):
-        if self._from_iterator_on_reset:
-            self._current = next(self.episode_iterator)
-        self._from_iterator_on_reset = True
-        return self._current
-
-
 class _GymEnv:
     """``habitat.gym.make_gym_from_config(...)``; ``env.env._env`` is the ``habitat.Env``, as in EBHabEnv."""
 
-    def __init__(self, episodes: list) -> None:
-        self.env = SimpleNamespace(env=SimpleNamespace(_env=_HabitatEnv(episodes)))
+    def __init__(self, episodes: list, seed: int) -> None:
+        self.env = SimpleNamespace(env=SimpleNamespace(_env=fake_habitat.HabitatEnv(episodes, seed)))
         self.number_of_episodes = len(episodes)
 
     def reset(self, return_info=False):
@@ -260,13 +230,14 @@ class EBHabEnv:
         from hydra.core.global_hydra import GlobalHydra
 
         GlobalHydra.instance().clear()  # EBHabEnv's first line
+        self.config = fake_habitat.get_config(HABITAT_CONFIG_PATH)
         assert eval_set in HABITAT_EVAL_SETS
         type(self).instances += 1
         self.eval_set, self.resolution, self.recording = eval_set, resolution, recording
         episodes = [SimpleNamespace(episode_id=str(i), scene_id=scene, task=i)
                     for i, (_, _, scene) in enumerate(HABITAT_TASKS)]  # fmt: skip
         self.dataset = SimpleNamespace(episodes=episodes)
-        self.env = _GymEnv(episodes)
+        self.env = _GymEnv(episodes, self.config.habitat.seed)
         self.env.resolution = resolution
         self.number_of_episodes = self.env.number_of_episodes * down_sample_ratio
         self._reset = False
@@ -278,6 +249,7 @@ class EBHabEnv:
         self._max_episode_steps = 30
         self._cur_invalid_actions = 0
         self._max_invalid_actions = 10
+        self._episode_start_time = 0  # as EmbodiedBench's __init__; reset() sets it
         self.episode_language_instruction = ""
         self.language_skill_set = list(HABITAT_ACTIONS)
         self.played: list[int] = []  # the dataset index of every episode habitat played
@@ -370,8 +342,9 @@ def install(monkeypatch, root: Path) -> SimpleNamespace:
     the adapters check; ``sys.modules`` forgets every ``embodiedbench`` module after the test.
 
     ``root`` gets ``embodiedbench/envs/eb_alfred/data/json_2.1.0/``, ``embodiedbench/envs/eb_habitat/datasets/
-    <subset>.pickle``, ``embodiedbench/envs/eb_habitat/data/replica_cad/`` and ``tmp/.X11-unix/X1`` (pass
-    ``root / "tmp"`` as the adapter's ``X_TMP_DIR``).
+    <subset>.pickle``, ``embodiedbench/envs/eb_habitat/data/replica_cad/``, EmbodiedBench's task yaml under
+    ``embodiedbench/envs/eb_habitat/config/task/``, habitat's config folder ``habitat/config/`` and
+    ``tmp/.X11-unix/X1`` (pass ``root / "tmp"`` as the adapter's ``X_TMP_DIR``).
     """
     source = root / "embodiedbench"
     for name, text in PACKAGE_FILES.items():
@@ -383,6 +356,16 @@ def install(monkeypatch, root: Path) -> SimpleNamespace:
     for subset in HABITAT_EVAL_SETS:
         (package / "eb_habitat" / "datasets" / f"{subset}.pickle").write_bytes(pickle.dumps({"episodes": []}))
     (package / "eb_habitat" / "data" / "replica_cad").mkdir(parents=True)
+    task_yaml = package / "eb_habitat" / "config" / "task" / "language_rearrangement.yaml"
+    fake_habitat.write_configs(monkeypatch, root / "habitat" / "config", task_yaml)
+    monkeypatch.setattr(f"{__name__}.HABITAT_CONFIG_PATH", str(task_yaml))
+    # A double built outside an adapter registers habitat's plugin and sets the version base for good, as habitat
+    # does: the test's end puts Hydra's registry and version base back, so no other test sees them.
+    plugins = Plugins.instance()
+    subclasses = {kind: list(classes) for kind, classes in plugins.plugin_type_to_subclass_list.items()}
+    monkeypatch.setattr(plugins, "plugin_type_to_subclass_list", defaultdict(list, subclasses))
+    monkeypatch.setattr(plugins, "class_name_to_class", dict(plugins.class_name_to_class))
+    monkeypatch.setattr(VersionBase.instance(), "version_base", VersionBase.instance().getbase())
     (root / "tmp" / ".X11-unix").mkdir(parents=True)
     (root / "tmp" / ".X11-unix" / "X1").touch()
     for name in [m for m in sys.modules if m.split(".")[0] == "embodiedbench"]:

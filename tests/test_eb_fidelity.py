@@ -9,11 +9,14 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import pytest
 from hydra import initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
+from hydra.version import getbase
+from packaging.version import Version
 
 from memctrl.envs import embodiedbench
 from memctrl.envs.embodiedbench import (
@@ -119,6 +122,23 @@ def test_unplayable_responses_are_classified_as_embodiedbenchs_planner_does():
     for text in ["", "I would pick up the apple.", '{"plan": []}', '{"executable_plan": [{"action_name": "x"}]}',
                  "{'executable_plan': []}", '["executable_plan"]']:  # fmt: skip
         assert classify_unplayable(text) == "output_format_error", text
+
+
+# -- 3. The prompt (EmbodiedBench's own: tests/test_eb_prompts.py) ---------------------------------------------
+
+
+def test_babyai_ebs_prompt_keeps_its_own_rules_apart_from_embodiedbenchs():
+    from memctrl.backbones import prompts
+
+    text = prompts.episode_text(
+        "open the red door.", ["turn left", "open the red door", "go through the red door"]
+    )
+    assert (
+        "a locked door opens only while you carry a key of its colour." in text
+    )  # BabyAI-EB's rule stays here
+    assert (
+        "Task Execution Example" not in text and "Multiple Instances" not in text
+    )  # none of EB-ALFRED's text
 
 
 # -- 4. Simulator exceptions ----------------------------------------------------------------------------------
@@ -236,7 +256,63 @@ def test_summary_json_is_embodiedbenchs_and_ours_sits_beside_the_results(eb, tmp
     assert ours["success_rate"] == 0.5 and ours["num_episodes"] == 2 and ours["empty_plan_episodes"] == 0
 
 
+def test_elapsed_seconds_hold_embodiedbenchs_value_and_type_per_env(eb, monkeypatch):
+    clock = [1000.0]  # seconds; time.time() reads it, so every elapsed time below is exact
+    monkeypatch.setattr(time, "time", lambda: clock[0])
+    raw = fake.EBHabEnv("base")
+    raw.reset()
+    assert raw.step(1)[3]["episode_elapsed_seconds"] == (0.0,)  # the double returns EBHabEnv's 1-tuple
+    habitat, alfred = EBHabitatAdapter("base"), EBAlfredAdapter("base")
+    habitat.reset(episode_index=1)
+    alfred.reset(episode_index=0)
+    clock[0] += 2.5
+    _, _, _, stepped = habitat.step("navigate to the table 1")
+    assert stepped["episode_elapsed_seconds"] == 2.5 and stepped["eb_episode_elapsed_seconds"] == [2.5]
+    _, _, _, found = alfred.step("find a Apple")
+    assert found["episode_elapsed_seconds"] == found["eb_episode_elapsed_seconds"] == 2.5
+    assert type(found["eb_episode_elapsed_seconds"]) is float
+    clock[0] += 1.0
+    # After a -1 / -2 plan the evaluator falls back to `time.time() - env._episode_start_time`: a float.
+    _, _, _, invalid = habitat.step("", reasoning=UNKNOWN_ACTION)
+    _, _, _, empty = alfred.step("", reasoning=EMPTY)
+    assert invalid["eb_episode_elapsed_seconds"] == empty["eb_episode_elapsed_seconds"] == 3.5
+    assert invalid["episode_elapsed_seconds"] == empty["episode_elapsed_seconds"] == 3.5
+
+
+def test_result_files_hold_embodiedbenchs_elapsed_seconds(eb, monkeypatch, tmp_path):
+    clock = [1000.0]
+    monkeypatch.setattr(time, "time", lambda: clock[0])
+    results = tmp_path / "base" / "results"
+    habitat = EBHabitatAdapter("base")
+    habitat.reset(episode_index=0)  # "Pick up the apple.": two env steps, the second ends it
+    clock[0] += 2.0
+    won = [habitat.step("navigate to the table 1")[3], habitat.step("pick up the apple")[3]]
+    habitat.reset(episode_index=1)
+    clock[0] += 4.0
+    ended_by_empty_plan = [habitat.step("navigate to the table 1")[3], habitat.step("", reasoning=EMPTY)[3]]
+    first = json.loads(write_episode_result(results, 0, won).read_text())
+    second = json.loads(write_episode_result(results, 1, ended_by_empty_plan).read_text())
+    assert first["episode_elapsed_seconds"] == [2.0]  # EB-Habitat's file: json's list of the 1-tuple
+    assert second["episode_elapsed_seconds"] == 4.0  # the evaluator's placeholder after a -2 plan
+    assert summarize_results(results)["episode_elapsed_seconds"] == 3.0  # ours reads [2.0] as 2.0
+    alfred = EBAlfredAdapter("base")
+    alfred.reset(episode_index=2)
+    clock[0] += 1.5
+    infos = [alfred.step("find a Apple")[3], alfred.step("pick up the Apple")[3]]
+    saved = json.loads(write_episode_result(tmp_path / "alfred", 2, infos).read_text())
+    assert saved["episode_elapsed_seconds"] == 1.5 and saved["task_success"] == 1.0  # EB-ALFRED's: a float
+
+
 # -- 7. Import side effects -----------------------------------------------------------------------------------
+
+
+def _search_path_providers() -> list[str]:
+    """The providers of the search path a Hydra initialized now gets (plugins add theirs at initialization)."""
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return [
+            element.provider
+            for element in GlobalHydra.instance().hydra.config_loader.get_search_path().get_path()
+        ]
 
 
 def test_the_double_has_embodiedbenchs_side_effects(eb, tmp_path):
@@ -245,21 +321,29 @@ def test_the_double_has_embodiedbenchs_side_effects(eb, tmp_path):
     importlib.import_module("embodiedbench.envs.eb_alfred.EBAlfEnv")
     assert (eb.run_dir / "data").is_symlink()  # what an unguarded import leaves in the working directory
     os.unlink(eb.run_dir / "data")
-    with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
-        fake.EBHabEnv("base")
+    providers = _search_path_providers()
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.2"):
+        env = fake.EBHabEnv("base")
         assert not GlobalHydra.instance().is_initialized()
+        assert getbase() == Version("1.3")  # habitat.get_config composes with version_base=None
+    assert env.config.habitat.seed == 100  # composed from habitat's folder, found through the plugin
+    assert "habitat" not in providers and _search_path_providers() == [*providers[:-1], "habitat", "schema"]
 
 
 @pytest.mark.parametrize("kind", ["eb_alfred", "eb_habitat"])
 def test_building_an_adapter_leaves_no_files_and_hydra_as_it_was(eb, kind):
-    with initialize_config_dir(config_dir=str(CONFIGS), version_base=None):
+    providers = _search_path_providers()
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.2"):
         hydra = GlobalHydra.instance().hydra
         env = make_embodiedbench_env(kind)
         env.reset(episode_index=0)
         env.step(env.language_skill_set[0])
-        assert GlobalHydra.instance().hydra is hydra
+        assert GlobalHydra.instance().hydra is hydra and getbase() == Version("1.2")
+    assert _search_path_providers() == providers  # habitat's plugin is not left registered
     assert list(eb.run_dir.iterdir()) == [] and Path.cwd() == eb.run_dir
     assert not (eb.package / "eb_habitat" / "data").is_symlink()
+    if kind == "eb_habitat":  # a second build composes habitat's config again, with its plugin
+        assert EBHabitatAdapter("base")._env.config.habitat.seed == 100
 
 
 def test_an_empty_plan_from_the_expert_ends_the_expert_episode(eb):
@@ -273,6 +357,8 @@ def test_an_empty_plan_from_the_expert_ends_the_expert_episode(eb):
 
     env = EBAlfredAdapter("base", resolution=8)
     expert = FallibleExpert(EmptyPlanExpert(), p_random=0.0)
-    _, rows, stats = collect_expert_episodes(env, expert, EchoBackbone(), num_episodes=1, label_rules=["paper"])
+    _, rows, stats = collect_expert_episodes(
+        env, expert, EchoBackbone(), num_episodes=1, label_rules=["paper"]
+    )
     assert len(rows) == 1 and stats["success"] == 0.0  # one step: EB's -2 plan ends the episode at once
     assert rows[0]["action"] == "" and not rows[0]["valid"]

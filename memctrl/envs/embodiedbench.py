@@ -27,9 +27,13 @@ EmbodiedBench; ``context`` is ignored (EmbodiedBench has no memory rule).
   once before any reset. ``info["eb_episode"]`` is EmbodiedBench's number for the episode's result file. ALFRED
   rebuilds its action list on every reset; Habitat's takes integer ids only (names are mapped to ids here).
   EmbodiedBench ships only evaluation episodes: ``split="train"`` plays the same ones.
+* **Elapsed time**: ``info["episode_elapsed_seconds"]`` is a float; ``info["eb_episode_elapsed_seconds"]`` is what
+  EmbodiedBench's result file holds if the episode ends at that step: ``[seconds]`` after an EB-Habitat env step
+  (``EBHabEnv`` returns a 1-tuple, which ``json.dump`` writes as a list), a float after an EB-ALFRED env step and
+  after any step that took no env step (the evaluator's ``time.time() - env._episode_start_time``).
 * **Setup** (``memctrl.envs.embodiedbench_setup``): a missing install, X server or dataset raises
   ``EmbodiedBenchSetupError`` naming the fix; importing and building EmbodiedBench leaves no ``data`` link in the
-  working directory and Hydra's global state as it was.
+  working directory, and Hydra's global state, plugin registry and version base as they were.
 
 Neither simulator was run while writing this module; it is tested against a double of EmbodiedBench's contract
 (``tests/fake_embodiedbench.py``). docs/embodiedbench.md lists what matches EmbodiedBench (each with the file it

@@ -115,7 +115,6 @@ class EmbodiedBenchEnv:
         self._task_success = 0.0
         self._task_progress = 0.0
         self._subgoal_reward: float | None = None
-        self._episode_start = time.time()
 
     # -- the embodied-env interface ------------------------------------------------------------------------
 
@@ -149,7 +148,6 @@ class EmbodiedBenchEnv:
         self._env_step = 0
         self._task_success = self._task_progress = 0.0
         self._subgoal_reward = None
-        self._episode_start = time.time()
         self.last_observation = self._observation(raw)
         return self.last_observation
 
@@ -168,15 +166,17 @@ class EmbodiedBenchEnv:
             return self._simulator_failure(action_id, reasoning, errors)
         raw, reward, done, info = result
         info = dict(info)
-        elapsed = info["episode_elapsed_seconds"]
+        elapsed = info["episode_elapsed_seconds"]  # EBHabEnv: a 1-tuple (a trailing comma in its step())
         info.update(
             task_success=float(info["task_success"]),
             task_progress=float(info["task_progress"]),
             last_action_success=float(info["last_action_success"]),
             env_step=int(info["env_step"]),
             action_id=int(info["action_id"]),
-            # EBHabEnv stores a 1-tuple here (a trailing comma in its step()).
             episode_elapsed_seconds=float(elapsed[0] if isinstance(elapsed, tuple) else elapsed),
+            # What the evaluator's result file holds when the episode ends here: json.dump writes the 1-tuple
+            # as a one-element list, so EB-Habitat's files hold [seconds], EB-ALFRED's a float.
+            eb_episode_elapsed_seconds=[float(elapsed[0])] if isinstance(elapsed, tuple) else float(elapsed),
             reward=float(reward),
             eb_episode=self._eb_episode(),
         )
@@ -261,6 +261,9 @@ class EmbodiedBenchEnv:
         self, action_id: int, description: str, reasoning: str, reward: float, feedback: str
     ) -> dict:
         """The info of an agent step that took no env step, from the episode's last known state."""
+        # The evaluator's placeholder info after a -1 / -2 plan has no episode_elapsed_seconds, so its result file
+        # holds `time.time() - env._episode_start_time`, a float for both simulators.
+        elapsed = time.time() - self._env._episode_start_time
         info = {
             "task_success": self._task_success,
             "task_progress": self._task_progress,
@@ -271,7 +274,8 @@ class EmbodiedBenchEnv:
             "action_id": action_id,
             "action_description": description,
             "reasoning": reasoning,
-            "episode_elapsed_seconds": time.time() - self._episode_start,
+            "episode_elapsed_seconds": elapsed,
+            "eb_episode_elapsed_seconds": elapsed,
             "reward": reward,
             "eb_episode": self._eb_episode(),
         }

@@ -6,7 +6,8 @@ Two things EmbodiedBench (commit ``b247936``) does to its host process, and how 
   when it is imported, and both env modules import it (for its logger). :func:`import_quietly` imports them from
   a fresh temporary directory, deleted afterwards, so a MemCtrl run leaves no ``data`` link behind.
 * ``EBHabEnv.__init__`` calls ``GlobalHydra.instance().clear()`` (``habitat.get_config`` refuses to compose
-  inside an initialized Hydra). :func:`preserved_hydra` puts the caller's Hydra back afterwards.
+  inside an initialized Hydra), and ``habitat.get_config`` registers habitat's search-path plugin and sets Hydra's
+  version base for the rest of the process. :func:`preserved_hydra` puts all three back afterwards.
 
 Habitat resolves its scene assets (``data/replica_cad``, ``data/objects/ycb``, ...) from the working directory,
 which is why EmbodiedBench links ``data`` there. The README downloads them *inside* ``envs/eb_habitat``, so the
@@ -37,14 +38,16 @@ ALFRED_INSTALL_STEP = (
     "`pip install ai2thor==2.1.0 revtok==0.0.3 vocab==0.0.5 progressbar2==4.5.0 opencv-python==4.10.0.84 "
     "gym==0.23.0 scipy` (the EB-ALFRED pins of EmbodiedBench's conda_envs/environment.yaml)"
 )
-# The aihabitat conda builds of habitat-sim exist for Python 3.9 only (habitat-sim issues #2289 and #2625), and
-# MemCtrl needs Python >= 3.10 (torchrl / tensordict), so habitat-sim is built from source: its v0.3.0 setup.py
-# allows Python >= 3.9 and `pip install .` builds headless with Bullet (BUILD_FROM_SOURCE.md at v0.3.0).
+# habitat-sim v0.3.0's conda packages are built for Python 3.9 only (its conda-build/matrix_builder.py), and
+# MemCtrl's pinned torch / torchrl / tensordict need Python >= 3.10, so habitat-sim is built from source: its v0.3.0
+# setup.py allows Python >= 3.9, `pip install .` builds headless with Bullet, and its requirements.txt pins
+# numpy<1.24 (docs/embodiedbench.md says what was checked; the build itself was not run).
 HABITAT_INSTALL_STEP = (
     "build habitat-sim v0.3.0 from source into this env (its aihabitat conda packages are Python 3.9 only): "
     "`git clone --branch v0.3.0 https://github.com/facebookresearch/habitat-sim && cd habitat-sim && "
     "pip install -r requirements.txt && pip install . -v` (headless with Bullet; needs cmake and the EGL dev "
-    "libraries listed in its BUILD_FROM_SOURCE.md), then habitat-lab v0.3.0: `git clone -b v0.3.0 --depth 1 "
+    "libraries listed in its BUILD_FROM_SOURCE.md; its requirements.txt replaces this env's numpy with one "
+    "below 1.24), then habitat-lab v0.3.0: `git clone -b v0.3.0 --depth 1 "
     "https://github.com/facebookresearch/habitat-lab && pip install -e habitat-lab/habitat-lab`"
 )
 
@@ -70,16 +73,39 @@ def working_directory(path: str | Path) -> Iterator[None]:
 
 @contextlib.contextmanager
 def preserved_hydra() -> Iterator[None]:
-    """Restore Hydra's global state after a block that clears it (``EBHabEnv.__init__`` does)."""
-    from hydra.core.global_hydra import GlobalHydra
+    """Put Hydra's process-wide state back after a block that changes it, as building ``EBHabEnv`` does.
 
-    saved = GlobalHydra.instance().hydra
+    ``EBHabEnv.__init__`` clears ``GlobalHydra``, and its ``habitat.get_config`` (habitat-lab v0.3.x,
+    ``habitat/config/default.py``) calls ``Plugins.instance().register(HabitatConfigPlugin)``, a search-path plugin
+    that appends ``pkg://habitat/config/`` to the search path of every later compose, then composes inside
+    ``initialize_config_dir(version_base=None)``, which sets Hydra's version base. The caller's ``GlobalHydra``,
+    plugin registry and version base are restored. habitat needs its plugin only while ``get_config`` composes,
+    and every ``EBHabEnv`` calls it again. The structured configs that habitat and EmbodiedBench put in Hydra's
+    ``ConfigStore`` when imported stay: a later ``EBHabEnv`` composes with them (the modules are not imported
+    twice), and they are all under the ``habitat/`` group, which MemCtrl's configs do not have.
+    """
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.plugins import Plugins
+    from hydra.version import VersionBase
+
+    plugins = Plugins.instance()
+    saved_hydra = GlobalHydra.instance().hydra
+    saved_subclasses = {kind: list(classes) for kind, classes in plugins.plugin_type_to_subclass_list.items()}
+    saved_classes = dict(plugins.class_name_to_class)
+    saved_version_base = VersionBase.instance().getbase()
     try:
         yield
     finally:
         GlobalHydra.instance().clear()
-        if saved is not None:
-            GlobalHydra.instance().initialize(saved)
+        if saved_hydra is not None:
+            GlobalHydra.instance().initialize(saved_hydra)
+        # In place, so the registry keeps its own (defaultdict) objects.
+        plugins.plugin_type_to_subclass_list.clear()
+        plugins.plugin_type_to_subclass_list.update(saved_subclasses)
+        plugins.class_name_to_class.clear()
+        plugins.class_name_to_class.update(saved_classes)
+        # Assigned, not setbase(): an unset version base is a sentinel that setbase() rejects.
+        VersionBase.instance().version_base = saved_version_base
 
 
 def import_quietly(module_name: str, simulator_step: str) -> Any:

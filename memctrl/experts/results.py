@@ -12,6 +12,8 @@ EmbodiedBench adapter returned, with the evaluator's values:
   its ``episode_info``, which holds none yet;
 * ``planner_output_error`` counts output-format errors only (``info["output_format_error"]``); a plan that
   parses but names no available action is an invalid action, not an output error;
+* ``episode_elapsed_seconds`` is what EmbodiedBench writes (``info["eb_episode_elapsed_seconds"]``): a one-element
+  list after an EB-Habitat env step (its env returns a 1-tuple), otherwise a float;
 * the file of episode ``i`` is ``episode_{info["eb_episode"]}`` (``i + 1``, or ``selected_indexes[i] + 1`` for
   ALFRED), EmbodiedBench's name for it.
 
@@ -98,7 +100,10 @@ def episode_result(
         "planner_output_error": sum(bool(info.get("output_format_error")) for info in step_infos),
         # EmbodiedBench's ratio: invalid plans count in the numerator without an env step, so it can pass 1.
         "num_invalid_action_ratio": num_invalid / num_steps if num_steps > 0 else 0,
-        "episode_elapsed_seconds": float(last["episode_elapsed_seconds"]),
+        # EmbodiedBench's value and type (EB-Habitat: [seconds] after an env step); other envs give a float.
+        "episode_elapsed_seconds": last.get(
+            "eb_episode_elapsed_seconds", float(last["episode_elapsed_seconds"])
+        ),
     }
     if any("subgoal_reward" in info for info in step_infos):  # EB-Habitat
         result["subgoal_reward"] = 0 if placeholder else float(last.get("subgoal_reward", 0.0))
@@ -145,7 +150,9 @@ def summarize_results(results_dir: str | Path) -> dict[str, Any]:
     files = sorted(results_dir.glob("episode_*_final_res.json"), key=lambda f: int(f.name.split("_")[1]))
     if not files:
         raise FileNotFoundError(f"no episode_*_final_res.json under {results_dir}")
-    results = [json.loads(f.read_text(encoding="utf-8")) for f in files]
+    # average_json_values reads a one-element list as its element (EB-Habitat's episode_elapsed_seconds): so do we.
+    results = [{key: value[0] if isinstance(value, list) and len(value) == 1 else value
+                for key, value in json.loads(f.read_text(encoding="utf-8")).items()} for f in files]  # fmt: skip
     total = 0.0
     for r in results:
         total += r[EB_SUMMARY_KEY]
