@@ -254,7 +254,7 @@ def collect_expert_episodes(
                 embeddings[rule] += embeddings[label_rules[0]][-len(steps) :]  # the same inputs
                 continue
             embeddings[rule] += _embed_with_context(
-                backbone, observations, steps, instruction, labels[rule], horizon
+                backbone, observations, steps, instruction, labels[rule], horizon, list(env.language_skill_set)
             )
         for t, step in enumerate(steps):
             rows.append(
@@ -308,12 +308,14 @@ def _embed_with_context(
     instruction: str,
     labels: list[float],
     horizon: int | None,
+    action_names: list[str],
 ) -> list[torch.Tensor]:
     """The student's ``(D,)`` embedding of each step, given the context a memory fed by ``labels`` holds then."""
     bank, out = MemoryBank(horizon), []
     for observation, step, label in zip(observations, steps, labels, strict=True):
         with torch.no_grad():
-            out.append(backbone.embed(observation, instruction, bank.context(), step["action"]).float())
+            out.append(backbone.embed(observation, instruction, bank.context(), step["action"],
+                                      action_names=action_names).float())  # fmt: skip
         entry = MemoryEntry(observation=observation, action=step["action"], feedback=step["feedback"],
                             step=int(observation.get("env_step", 0)), success=step["valid"])  # fmt: skip
         update_memory(bank, entry, label > 0.5)

@@ -18,6 +18,8 @@ backbone:
   describe_observation: ${pretrain.describe_observation}
   image_size: ${pretrain.image_size}  # px
   max_new_tokens: ${pretrain.max_new_tokens}  # tokens
+  prefix_cache: false                 # the compact prompt's constant lead is ~30 of ~360 tokens: reuse ran
+                                      # 0.87-0.95x as fast on this agent (docs/performance.md)
 
 env:
   resolution: ${pretrain.image_size}  # px: render the views at the size the agent was trained on

@@ -93,6 +93,8 @@ class KeywordAgent(Backbone):
         instruction: str,
         context: Sequence[MemoryEntry] = (),
         action: str | None = None,
+        *,
+        action_names: Sequence[str] | None = None,
     ) -> torch.Tensor:
         words = _WORD.findall(f"{instruction} {observation.get('description', '')} {action or ''}".lower())
         out = torch.zeros(self.embedding_dim)  # (D,)

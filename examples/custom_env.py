@@ -168,6 +168,8 @@ class CueAgent(Backbone):
         instruction: str,
         context: Sequence[MemoryEntry] = (),
         action: str | None = None,
+        *,
+        action_names: Sequence[str] | None = None,
     ) -> torch.Tensor:
         colour = torch.as_tensor(observation["head_rgb"], dtype=torch.float32).mean(dim=(0, 1)) / 255  # (3,)
         text = observation["description"]

@@ -56,7 +56,7 @@ class EchoBackbone:
         self.invalid = invalid
         self.calls = 0
 
-    def embed(self, observation, instruction, context=(), action=None):
+    def embed(self, observation, instruction, context=(), action=None, *, action_names=None):
         return torch.full((self.embedding_dim,), float(observation["env_step"]))
 
     def act(self, observation, instruction, context, action_names):

@@ -290,7 +290,7 @@ def test_one_prefill_per_step_on_the_trained_agent(toy_run, span):
     from test_hf_backbone import CallCounter
 
     backbone = HFBackbone(
-        str(toy_run / AGENT_DIR), **agent_backbone_kwargs(toy_config()), embedding_span=span
+        str(toy_run / AGENT_DIR), **agent_backbone_kwargs(toy_config()), embedding_span=span, prefix_cache=False
     )
     env, observation = episode()
     context, observation = kept(env, observation, 2)

@@ -85,11 +85,12 @@ def test_is_the_cpu_default_and_takes_the_unpadded_path(monkeypatch):
         return calls[-1]
 
     monkeypatch.setattr(attention, "causal_left_padding", spy)
-    backbone = HFBackbone(str(tiny_model_dir("qwen2_5_vl")), max_new_tokens=2, image_size=56)
+    backbone = HFBackbone(str(tiny_model_dir("qwen2_5_vl")), max_new_tokens=2, image_size=56, prefix_cache=False)
     assert backbone.model.config._attn_implementation == attention.NAME
     image = np.zeros((8, 8, 3), dtype=np.uint8)
     descriptions = ("a room", "a long corridor with a red ball and a grey door")  # prompts of two lengths
-    backbone.embed_batch([{"head_rgb": image, "description": d} for d in descriptions], ["go"] * 2)
+    observations = [{"head_rgb": image, "description": d} for d in descriptions]
+    backbone.embed_batch(observations, ["go"] * 2, None, [["turn left"]] * 2)
     # One check per forward (the layers share the mask), and it found the left padding.
     assert len(calls) == 1 and calls[0] is not None and min(calls[0]) == 0 < max(calls[0])
 

@@ -5,8 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from memctrl.backbones.eb_prompts import EB_JSON_TEMPLATE, eb_action_messages, eb_examples, eb_prompt_data
-from memctrl.backbones.prompts import IMPORTANT_RULES, embed_messages
+from memctrl.backbones.eb_prompts import (
+    EB_JSON_TEMPLATE,
+    eb_action_messages,
+    eb_embed_messages,
+    eb_episode_text,
+    eb_examples,
+    eb_prompt_data,
+)
+from memctrl.backbones.prompts import IMPORTANT_RULES
 from memctrl.memory import MemoryEntry
 
 ALFRED_ACTIONS = ["find a Apple", "pick up the Apple", "find a Fridge", "open the Fridge", "find a Cabinet_2"]
@@ -60,10 +67,12 @@ def test_first_step_prompt_is_embodiedbenchs_with_the_important_rules():
     assert (
         "locked door" not in text and "key of its colour" not in text
     )  # BabyAI-EB's rule stays in BabyAI-EB's
-    assert (
-        "## Now the human instruction is: Put an apple in the fridge. You are supposed to output in json."
-        in text
-    )
+    # EB's instruction sentence ends the episode text; the observation follows, then EB's first-step request.
+    content = messages[0]["content"]
+    assert [part["type"] for part in content] == ["text", "image", "text"]
+    # OBS has no description: the header is only the view's label.
+    assert content[0]["text"].endswith("## Now the human instruction is: Put an apple in the fridge.\n\n## Current view:")
+    assert content[2]["text"].startswith("\nYou are supposed to output in json.")
     assert "output the action id (0 ~ 4) from the available actions to excute." in text
     assert text.endswith(EB_JSON_TEMPLATE)
     assert images[0] is OBS["head_rgb"] and len(images) == 1
@@ -87,14 +96,18 @@ def test_the_memory_is_embodiedbenchs_action_history():
     )
 
 
-def test_the_header_and_image_come_first_so_the_embedding_span_is_the_same():
+def test_the_episode_text_header_and_image_come_first_so_the_embedding_span_is_the_same():
     memory = [entry(1, "navigate to the sofa", "Last action executed successfully.")]
     messages, images = eb_action_messages(OBS, "Move the apple", memory, HABITAT_ACTIONS, env="eb_habitat",
                                           context_images=1)  # fmt: skip
-    prefix, prefix_images = embed_messages(OBS, "Move the apple")
+    prefix, prefix_images = eb_embed_messages(OBS, "Move the apple", memory, HABITAT_ACTIONS, env="eb_habitat")
     assert messages[0]["content"][:2] == prefix[0]["content"]
+    assert prefix[0]["content"][0]["text"].startswith(
+        eb_episode_text("eb_habitat", "Move the apple", HABITAT_ACTIONS, first_step=False) + "\n\n## Current view:"
+    )
     assert images[0] is prefix_images[0] and np.array_equal(images[1], memory[0].observation["head_rgb"])
     assert [part["type"] for part in messages[0]["content"]] == ["text", "image", "text", "image", "text"]
+    assert "The action history:\nStep 1, action id 0" in messages[0]["content"][2]["text"]
 
 
 def test_subset_and_shots_pick_embodiedbenchs_examples():

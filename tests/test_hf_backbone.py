@@ -65,8 +65,15 @@ def test_action_prompt_has_embodiedbench_shape_and_paper_rules():
         sample_observation(), "pick up the red ball.", context, SAMPLE_ACTIONS
     )
     content = messages[0]["content"]
+    # The episode's constant text first (system prompt, action list, instruction), then the observation.
     assert [item["type"] for item in content] == ["text", "image", "text"]
-    text = content[2]["text"]
+    header = "\n\n## Current observation: " + sample_observation()["description"] + "\n## Current view:"
+    assert content[0]["text"] == prompts.episode_text("pick up the red ball.", SAMPLE_ACTIONS) + header
+    assert prompts.episode_lead(messages, "pick up the red ball.", "full") == prompts.episode_text(
+        "pick up the red ball", SAMPLE_ACTIONS
+    )
+    text = content[0]["text"] + content[2]["text"]
+    assert "Step 3, action" in content[2]["text"] and "Step 3, action" not in content[0]["text"]
     assert "action id 0: turn left, \naction id 1: turn right" in text
     assert f"(0 ~ {len(SAMPLE_ACTIONS) - 1})" in text
     assert prompts.IMPORTANT_RULES in text and "The action_id must be picked from the available ids" in text
@@ -81,6 +88,7 @@ def test_action_prompt_has_embodiedbench_shape_and_paper_rules():
 
 def test_first_step_prompt_has_no_memory_block():
     messages, _ = prompts.action_messages(sample_observation(), INSTRUCTION, [], SAMPLE_ACTIONS)
+    assert [item["type"] for item in messages[0]["content"]] == ["text", "image", "text"]
     assert "Your memory" not in messages[0]["content"][2]["text"]
 
 
@@ -98,10 +106,14 @@ def test_context_images_are_the_last_k_kept_oldest_first():
 def test_embed_and_keep_prompts_start_like_the_action_prompt():
     observation = sample_observation()
     action, _ = prompts.action_messages(observation, INSTRUCTION, [entry(0)], SAMPLE_ACTIONS)
-    embed, _ = prompts.embed_messages(observation, INSTRUCTION)
+    embed, _ = prompts.embed_messages(observation, INSTRUCTION, action_names=SAMPLE_ACTIONS)
     keep, _ = prompts.keep_messages(observation, INSTRUCTION, [entry(0)])
-    assert embed[0]["content"] == action[0]["content"][:2] == keep[0]["content"][:2]
-    assert "yes or no" in keep[0]["content"][2]["text"]
+    assert embed[0]["content"] == action[0]["content"][:2]  # episode text and header, image
+    # The keep question opens with its own constant text, then the same header and image.
+    header = prompts.observation_header(observation, INSTRUCTION)
+    assert keep[0]["content"][0]["text"].endswith("human instruction is: pick up the red ball." + header)
+    assert keep[0]["content"][1] == action[0]["content"][1]
+    assert "Step 0, action" in keep[0]["content"][2]["text"] and "yes or no" in keep[0]["content"][2]["text"]
 
 
 def test_prompt_errors_name_the_problem():
@@ -119,12 +131,14 @@ def test_is_a_backbone_with_the_text_models_width(backbone):
     texts, embeddings = backbone.act_and_embed(observations, instructions, contexts, names)
     assert embeddings.shape == (3, backbone.embedding_dim) and embeddings.dtype == torch.float32
     assert len(texts) == 3 and all(isinstance(text, str) for text in texts)
-    assert backbone.embed(observations[0], instructions[0]).shape == (backbone.embedding_dim,)
+    assert backbone.embed(observations[0], instructions[0], action_names=names[0]).shape == (backbone.embedding_dim,)
     assert not torch.allclose(embeddings[0], embeddings[1])  # different observations, different embeddings
 
 
 def test_one_prefill_per_step(backbone):
-    """The language model sees the full prompt once; every later forward is a single new token."""
+    """The language model sees the full prompt once; every later forward is a single new token (without the
+    prefix cache; test_prefix_cache.py counts the forwards with it)."""
+    backbone = HFBackbone(backbone.name, max_new_tokens=MAX_NEW_TOKENS, image_size=56, prefix_cache=False)
     language_model = backbone.model.model.language_model
     inner = backbone.model.model
     vision = inner.visual if hasattr(inner, "visual") else inner.vision_tower
@@ -178,15 +192,18 @@ def test_batched_equals_unbatched(backbone):
         assert backbone.should_keep(observations[i], instructions[i], contexts[i]) == keeps[i]
 
 
-def test_embedding_depends_only_on_observation_and_instruction(backbone):
+def test_embedding_depends_only_on_observation_instruction_and_action_names(backbone):
     observations, instructions, contexts, names = batch()
     _, embeddings = backbone.act_and_embed(observations, instructions, contexts, names)
     torch.testing.assert_close(
-        backbone.embed_batch(observations, instructions), embeddings, atol=1e-5, rtol=1e-4
+        backbone.embed_batch(observations, instructions, None, names), embeddings, atol=1e-5, rtol=1e-4
     )
     other_memory = [[entry(5, "turn right")], [], [entry(7)]]
-    _, again = backbone.act_and_embed(observations, instructions, other_memory, [SAMPLE_ACTIONS] * 3)
+    _, again = backbone.act_and_embed(observations, instructions, other_memory, names)
     torch.testing.assert_close(again, embeddings, atol=1e-5, rtol=1e-4)
+    # The action list is part of the episode text before the observation, so it is read (the memory is not).
+    _, other_actions = backbone.act_and_embed(observations, instructions, contexts, [SAMPLE_ACTIONS] * 3)
+    assert not torch.allclose(other_actions[1], embeddings[1], atol=1e-4)
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -194,20 +211,26 @@ def test_embedding_depends_only_on_observation_and_instruction(backbone):
 def test_embedding_is_the_hidden_state_at_the_current_images_last_token(kind, layer):
     backbone = HFBackbone(str(tiny_model_dir(kind)), image_size=56, embedding_layer=layer)
     observation = sample_observation()
-    inputs = backbone._encode([prompts.embed_messages(observation, INSTRUCTION)])  # one row: no padding
+    chat = prompts.embed_messages(observation, INSTRUCTION, action_names=SAMPLE_ACTIONS)
+    inputs = backbone._encode([chat])  # one row: no padding
     ids = inputs["input_ids"][0].tolist()
     last_image = len(ids) - 1 - ids[::-1].index(backbone.image_token_id)
     with torch.inference_mode():
         hidden = backbone.model(**inputs, output_hidden_states=True).hidden_states  # every layer
-    torch.testing.assert_close(backbone.embed(observation, INSTRUCTION), hidden[layer][0, last_image].float())
+    embedding = backbone.embed(observation, INSTRUCTION, action_names=SAMPLE_ACTIONS)
+    torch.testing.assert_close(embedding, hidden[layer][0, last_image].float())
 
 
 def test_pooling_and_layer_options_change_the_embedding():
     directory = str(tiny_model_dir("qwen2_vl"))
     observation = sample_observation()
-    last = HFBackbone(directory, image_size=56).embed(observation, INSTRUCTION)
-    mean = HFBackbone(directory, image_size=56, pooling="mean").embed(observation, INSTRUCTION)
-    first_layer = HFBackbone(directory, image_size=56, embedding_layer=0).embed(observation, INSTRUCTION)
+    last = HFBackbone(directory, image_size=56).embed(observation, INSTRUCTION, action_names=SAMPLE_ACTIONS)
+    mean = HFBackbone(directory, image_size=56, pooling="mean").embed(
+        observation, INSTRUCTION, action_names=SAMPLE_ACTIONS
+    )
+    first_layer = HFBackbone(directory, image_size=56, embedding_layer=0).embed(
+        observation, INSTRUCTION, action_names=SAMPLE_ACTIONS
+    )
     assert not torch.allclose(last, mean) and not torch.allclose(last, first_layer)
 
 
@@ -225,7 +248,7 @@ def test_context_images_reach_the_model():
     patches_per_image = (56 // 14) ** 2
     assert vision_calls.lengths == [(1 + 2 + 3) * patches_per_image]
     torch.testing.assert_close(
-        backbone.embed_batch(observations, instructions), embeddings, atol=1e-5, rtol=1e-4
+        backbone.embed_batch(observations, instructions, None, names), embeddings, atol=1e-5, rtol=1e-4
     )
 
 
@@ -288,7 +311,7 @@ def test_bad_observation_image_is_named():
     backbone = HFBackbone(str(tiny_model_dir("qwen2_vl")), max_new_tokens=2, image_size=56)
     observation = {**sample_observation(), "head_rgb": np.zeros((32, 32), dtype=np.float32)}
     with pytest.raises(ValueError, match=r"head_rgb'\] must be a uint8 H×W×3 array, got float32 \(32, 32\)"):
-        backbone.embed(observation, INSTRUCTION)
+        backbone.embed(observation, INSTRUCTION, action_names=SAMPLE_ACTIONS)
 
 
 def test_missing_local_model_says_how_to_point_at_a_directory(tmp_path):
@@ -368,9 +391,8 @@ def test_memory_first_moves_only_the_memory():
     assert first[0]["content"][:2] == plain[0]["content"][:2]
     assert first[0]["content"][2]["text"] == prompts.memory_block(context)
     assert prompts.render_context(context) not in first[0]["content"][3]["text"]
-    assert (
-        prompts.embed_messages(observation, INSTRUCTION, context)[0][0]["content"] == first[0]["content"][:3]
-    )
+    embed = prompts.embed_messages(observation, INSTRUCTION, context, action_names=SAMPLE_ACTIONS)
+    assert embed[0][0]["content"] == first[0]["content"][:3]
 
 
 @pytest.mark.parametrize("style", prompts.PROMPT_STYLES)
@@ -386,7 +408,7 @@ def test_context_span_reads_the_memory_and_observation_span_does_not(style):
         _, second = backbone.act_and_embed(observations, instructions, other, names)
         # embed() prefills only the span and gives the same embedding as the acting prompt's prefill.
         torch.testing.assert_close(
-            backbone.embed_batch(observations, instructions, contexts), first, atol=1e-5, rtol=1e-4
+            backbone.embed_batch(observations, instructions, contexts, names), first, atol=1e-5, rtol=1e-4
         )
         embeddings[span] = (first, second)
     torch.testing.assert_close(*embeddings["observation"], atol=1e-5, rtol=1e-4)
@@ -399,7 +421,7 @@ def test_context_span_reads_the_memory_and_observation_span_does_not(style):
 def test_one_prefill_per_step_for_every_style_and_span(style, span):
     backbone = HFBackbone(
         str(tiny_model_dir("qwen2_5_vl")), max_new_tokens=MAX_NEW_TOKENS, image_size=56, prompt=style,
-        embedding_span=span,
+        embedding_span=span, prefix_cache=False,
     )  # fmt: skip
     observations, instructions, contexts, names = batch()
     chats = [

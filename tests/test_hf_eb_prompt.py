@@ -1,5 +1,6 @@
 """HFBackbone with EmbodiedBench's own prompt (prompt=eb_alfred | eb_habitat): EB's text reaches the model, one
-prefill per step, and μ's embedding is the same as with any other prompt that starts with the same header."""
+prefill per step (with the prefix cache: EB's system prompt once per episode, then only the rest), and μ's
+embedding is ``embed``'s, whose prompt is the acting prompt up to the current image."""
 
 from __future__ import annotations
 
@@ -14,19 +15,29 @@ from tests.tiny_models import sample_observation, tiny_model_dir
 ACTIONS = ["find a Apple", "pick up the Apple", "find a Fridge", "open the Fridge", "put down the object in hand"]
 
 
-def test_the_eb_prompt_is_prefilled_once_and_keeps_the_embedding_span():
+@pytest.mark.parametrize("prefix_cache", [False, True])
+def test_the_eb_prompt_is_prefilled_once_and_keeps_the_embedding_span(prefix_cache):
     model = str(tiny_model_dir("qwen2_5_vl"))
-    eb = HFBackbone(model, prompt="eb_alfred", max_new_tokens=4, image_size=56)
-    full = HFBackbone(model, prompt="full", max_new_tokens=4, image_size=56)
+    eb = HFBackbone(model, prompt="eb_alfred", max_new_tokens=4, image_size=56, prefix_cache=prefix_cache)
+    full = HFBackbone(model, prompt="full", max_new_tokens=4, image_size=56, prefix_cache=prefix_cache)
     observation = sample_observation()
     context = [MemoryEntry(observation=sample_observation(1), action="find a Apple", feedback="ok", step=0)]
-    text_calls = CallCounter(eb.model.model.language_model)
-    _, embedding = eb.act_and_embed([observation], ["put an apple in the fridge"], [context], [ACTIONS])
-    text_calls.handle.remove()
-    prompt_len = eb.prompt_tokens
-    assert text_calls.lengths[0] == prompt_len and all(n == 1 for n in text_calls.lengths[1:])  # one prefill
-    torch.testing.assert_close(embedding[0], full.embed(observation, "put an apple in the fridge"))
-    assert eb.prompt_tokens > full.prompt_tokens  # EB's examples make the prompt much longer
+    instruction = "put an apple in the fridge"
+    for step in range(2):
+        text_calls = CallCounter(eb.model.model.language_model)
+        before = eb.prompt_tokens
+        _, embedding = eb.act_and_embed([observation], [instruction], [context], [ACTIONS])
+        text_calls.handle.remove()
+        prefilled = eb.prompt_tokens - before
+        # Without reuse one prefill of the whole prompt; with it, the prefix once (step 0), then only the rest.
+        prefills = [n for n in text_calls.lengths if n > 1]
+        assert sum(prefills) == prefilled and all(n == 1 for n in text_calls.lengths[len(prefills) :])
+        assert len(prefills) == (1 + (prefix_cache and step == 0))
+        if prefix_cache and step:
+            assert prefilled < eb.prompt_tokens_presented / 2 / 10  # EB's system prompt is most of the prompt
+    torch.testing.assert_close(embedding[0], eb.embed(observation, instruction, context, action_names=ACTIONS))
+    full.act_and_embed([observation], [instruction], [context], [ACTIONS])
+    assert eb.prompt_tokens_presented > 2 * full.prompt_tokens_presented  # EB's examples make the prompt longer
 
 
 def test_the_eb_prompt_refuses_a_context_span():

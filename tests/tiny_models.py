@@ -1,4 +1,4 @@
-"""Tiny random Qwen2.5-VL, Qwen2-VL and Gemma-3 checkpoints, built from their config classes, for CPU tests.
+"""Tiny random Qwen2.5-VL, Qwen2-VL and Gemma-3 checkpoints (and a LLaVA shaped like ``memctrl.agent``'s), built from their config classes, for CPU tests.
 
 Each checkpoint is a real ``save_pretrained`` directory (weights, config, generation config, tokenizer, image
 processor, chat template) that ``AutoModelForImageTextToText`` / ``AutoProcessor.from_pretrained`` load exactly as
@@ -44,8 +44,11 @@ from transformers.utils import logging as hf_logging
 from memctrl.backbones import prompts
 from memctrl.memory import MemoryEntry
 
-TinyKind = Literal["qwen2_5_vl", "qwen2_vl", "gemma3"]
+TinyKind = Literal["qwen2_5_vl", "qwen2_vl", "gemma3", "llava"]
 KINDS: tuple[TinyKind, ...] = ("qwen2_5_vl", "qwen2_vl", "gemma3")
+# The trained agent's architecture (memctrl.agent.model: CLIP + Llama, a word-level tokenizer), 28 px images of
+# 7 x 7 patches = 49 tokens. Not in KINDS: only the tests that name it build it.
+LLAVA: TinyKind = "llava"
 
 # Condensed from the models' hub chat templates: the same special tokens and turn layout.
 QWEN_CHAT_TEMPLATE = (
@@ -136,6 +139,9 @@ def _train_bpe(
             vocab_size=vocab_size,
             special_tokens=special + [f"<0x{i:02X}>" for i in range(256)],
             show_progress=False,
+            # Nothing splits the text before BPE, so on this tiny corpus it would learn whole prompt lines (a
+            # token running from the instruction into an observation's description); real vocabularies do not.
+            max_token_length=16,
         )
     else:  # GPT-2 style byte level (as Qwen2Tokenizer)
         tokenizer = Tokenizer(models.BPE())
@@ -187,8 +193,11 @@ def build_tiny_model(
     Returns:
         ``directory`` as a Path, loadable with ``HFBackbone(model=str(directory))``.
     """
+    if kind == LLAVA:
+        return _build_tiny_llava(directory, hidden_size=hidden_size, num_hidden_layers=num_hidden_layers,
+                                 num_attention_heads=num_attention_heads, seed=seed)  # fmt: skip
     if kind not in KINDS:
-        raise ValueError(f"unknown tiny model kind {kind!r}; valid: {KINDS}")
+        raise ValueError(f"unknown tiny model kind {kind!r}; valid: {(*KINDS, LLAVA)}")
     directory = Path(directory)
     side = image_side or IMAGE_SIDES[kind]
     if side % 28:
@@ -316,6 +325,36 @@ def build_tiny_model(
     torch.manual_seed(seed)
     model = model_class(config)
     model.generation_config = GenerationConfig(eos_token_id=eos, pad_token_id=pad)
+    hf_logging.disable_progress_bar()
+    model.save_pretrained(directory)
+    processor.save_pretrained(directory)
+    return directory
+
+
+def _build_tiny_llava(
+    directory: str | Path, *, hidden_size: int, num_hidden_layers: int, num_attention_heads: int, seed: int
+) -> Path:
+    """A random LLaVA built by ``memctrl.agent.model.build_agent`` (the trained agent's builder), saved."""
+    from types import SimpleNamespace
+
+    from memctrl.agent.model import build_agent
+    from memctrl.agent.tokenizer import build_tokenizer
+
+    directory = Path(directory)
+    tokenizer = build_tokenizer(_corpus())
+    model_cfg = SimpleNamespace(
+        patch_size=4,  # px a patch: 28 px images
+        vision_hidden_size=32,
+        vision_layers=2,
+        vision_heads=2,
+        hidden_size=hidden_size,
+        layers=num_hidden_layers,
+        heads=num_attention_heads,
+        kv_heads=1,
+        intermediate_size=2 * hidden_size,
+        max_positions=8192,  # tokens
+    )
+    model, processor = build_agent(tokenizer, model_cfg, seed=seed)
     hf_logging.disable_progress_bar()
     model.save_pretrained(directory)
     processor.save_pretrained(directory)

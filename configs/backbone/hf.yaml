@@ -16,3 +16,6 @@ prompt: full                          # full (EmbodiedBench's prompt) | compact 
 describe_observation: true            # put the observation's text description in the prompt (false: image only)
 embedding_span: observation           # observation: μ's embedding pools (O_c, I), as in the paper | context: up
                                       # to the end of the memory context too, so μ can tell what is kept
+prefix_cache: true                    # reuse each episode's prompt-prefix KV (system text, action list,
+                                      # instruction) at every step: same tokens and embeddings, fewer tokens
+                                      # prefilled; keeps up to 32 prefixes' KV in device memory | false

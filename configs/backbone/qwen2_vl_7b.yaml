@@ -16,3 +16,4 @@ pooling: last                       # last | mean, over the prompt up to the cur
 max_new_tokens: 1024                # tokens per response (EmbodiedBench allows 2048; a plan is 300-600)
 image_size: 448                     # px, head_rgb resized to a square (448 px = 256 image tokens)
 context_images: 0                   # images of the last k kept observations added to the prompt
+prefix_cache: true                  # reuse the episode prefix's KV; each kept prefix costs its KV in GPU memory

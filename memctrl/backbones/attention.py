@@ -9,7 +9,8 @@ When a prefill's mask is exactly "causal over each row's real tokens" (left padd
 per mask, which every layer shares), this runs each row's attention on its real tokens with ``is_causal=True``, the
 CPU analogue of FlashAttention-2's unpadded (varlen) path. It is the same attention, so the outputs at real positions
 match transformers' SDPA to float rounding (tested). Any other mask (Gemma-3's bidirectional image blocks, sliding
-windows), a decode step (one query) or an unmasked call goes to transformers' own SDPA unchanged. Every projection
+windows), a decode step (one query), a prefill after a reused prompt prefix (``prefix_cache``: fewer queries than
+keys) or an unmasked call goes to transformers' own SDPA unchanged. Every projection
 and MLP still runs on the whole batch: only the attention kernel loops over rows.
 
 Importing this module registers the name with transformers' ``AttentionInterface`` and ``AttentionMaskInterface``.

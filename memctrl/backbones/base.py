@@ -39,10 +39,13 @@ class Backbone(Protocol):
         instruction: str,
         context: Sequence[MemoryEntry] = (),
         action: str | None = None,
+        *,
+        action_names: Sequence[str] | None = None,
     ) -> torch.Tensor:
         """The ``(D,)`` embedding of one observation under one instruction, given the memory context and the
         proposed action name (which a backbone whose ``embeds_context`` / ``embeds_action`` is false ignores).
-        ``act_and_embed`` embeds each observation with the action it proposes."""
+        ``act_and_embed`` embeds each observation with the action it proposes. ``action_names`` are the
+        episode's (an MLLM prompt that lists them before the observation reads them; others ignore them)."""
         ...
 
     def act(

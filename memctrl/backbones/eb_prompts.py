@@ -15,9 +15,11 @@ What the paper changes (section "MLLM Prompts & Decoder Modifications"), and wha
   env feedback: {feedback}`` (EmbodiedBench numbers every executed step 0, 1, 2, ...; a kept step keeps its env
   step, so the gaps show what was dropped; a kept step whose plan held no valid action reads ``no valid action``);
 * decoding is by action name (``memctrl.backbones.decoding``), which needs nothing from the prompt;
-* the user turn opens with ``prompts.observation_header`` and the current image, then EmbodiedBench's text: the
-  memory head's embedding is pooled over that span, so ``prompts.embed_messages(observation, instruction)`` is
-  this prompt's prefix (EmbodiedBench puts the image first and its whole text after it);
+* the user turn opens with EmbodiedBench's system prompt and the instruction (:func:`eb_episode_text`, the same at
+  every step of an episode, so ``HFBackbone`` reuses its KV cache), then ``prompts.observation_header`` and the
+  current image, then the history and EmbodiedBench's closing sentences. The memory head's embedding is pooled up
+  to the end of the current image, so :func:`eb_embed_messages` is this prompt's prefix (EmbodiedBench puts the
+  image first and its whole text after it);
 * ``context_images`` shows the images of the last kept observations (EmbodiedBench's ``multistep`` shows the last
   k steps' images, kept or not).
 
@@ -33,7 +35,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from memctrl.backbones.prompts import IMPORTANT_RULES, observation_header
+from memctrl.backbones.prompts import IMPORTANT_RULES, ChatPrompt, observation_header
 from memctrl.memory import MemoryEntry
 
 EB_PROMPT_ENVS = ("eb_alfred", "eb_habitat")
@@ -119,6 +121,41 @@ def eb_system_prompt(
     return system + "\n" + IMPORTANT_RULES
 
 
+def eb_episode_text(
+    env: Literal["eb_alfred", "eb_habitat"],
+    instruction: str,
+    action_names: Sequence[str],
+    *,
+    eval_set: str = "base",
+    n_shots: int = EB_N_SHOTS,
+    first_step: bool = True,
+) -> str:
+    """The prompt's opening, the same at every step of an episode (with a history, ``first_step=False``, from the
+    second step on): :func:`eb_system_prompt` and the instruction."""
+    system = eb_system_prompt(env, action_names, eval_set=eval_set, n_shots=n_shots, first_step=first_step)
+    return system + f"\n\n## Now the human instruction is: {instruction.rstrip('.')}."
+
+
+def eb_embed_messages(
+    observation: dict[str, Any],
+    instruction: str,
+    context: Sequence[MemoryEntry],
+    action_names: Sequence[str],
+    *,
+    env: Literal["eb_alfred", "eb_habitat"],
+    eval_set: str | None = None,
+    n_shots: int = EB_N_SHOTS,
+) -> ChatPrompt:
+    """The prefix of :func:`eb_action_messages` the embedding is pooled over: the episode text, the header and the
+    current image. ``context`` is read only for whether it is empty (EmbodiedBench's example headings differ)."""
+    eval_set = observation.get("eval_set", "base") if eval_set is None else eval_set
+    text = eb_episode_text(env, instruction, action_names, eval_set=eval_set, n_shots=n_shots,
+                           first_step=not context)  # fmt: skip
+    # One text item: Gemma's chat template trims each item, which would glue the instruction to the header.
+    content = [{"type": "text", "text": text + observation_header(observation, instruction)}, {"type": "image"}]
+    return [{"role": "user", "content": content}], [observation["head_rgb"]]
+
+
 def eb_history(context: Sequence[MemoryEntry], action_names: Sequence[str]) -> str:
     """The memory as EmbodiedBench's action history, oldest first."""
     ids = {name: i for i, name in reversed(list(enumerate(action_names)))}  # the first of duplicates
@@ -161,8 +198,9 @@ def eb_action_messages(
         json_template: append EmbodiedBench's JSON description (for a model served without a JSON schema).
 
     Returns:
-        ``(messages, images)`` as ``prompts.action_messages``: the content is ``[header, current image, text,
-        (context images with their step labels), ...]``, images are ``[O_c's image, context images oldest first]``.
+        ``(messages, images)`` as ``prompts.action_messages``: the content is ``[episode text and header, current
+        image, history and closing (or history, context images with their step labels, closing)]``, images are
+        ``[O_c's image, context images oldest first]``.
 
     Examples:
         >>> messages, images = eb_action_messages(obs, "Put a mug in the sink", [], names, env="eb_alfred")  # doctest: +SKIP
@@ -174,17 +212,16 @@ def eb_action_messages(
     eval_set = observation.get("eval_set", "base") if eval_set is None else eval_set
     instruction = instruction.rstrip(".")  # as process_prompt
     last = len(action_names) - 1
-    text = eb_system_prompt(env, action_names, eval_set=eval_set, n_shots=n_shots, first_step=not context)
-    text += f"\n\n## Now the human instruction is: {instruction}."
+    text = ""  # what follows the current image
     if context:
-        text += HISTORY_HEADER + eb_history(context, action_names)
+        text = HISTORY_HEADER + eb_history(context, action_names)
         closing = LATER_STEP.format(instruction=instruction, last=last)
     else:
         closing = FIRST_STEP.format(last=last)
     if json_template:
         closing += EB_JSON_TEMPLATE
-    content: list[dict[str, Any]] = [{"type": "text", "text": observation_header(observation, instruction)},
-                                     {"type": "image"}]  # fmt: skip
+    content = eb_embed_messages(observation, instruction, context, action_names, env=env, eval_set=eval_set,
+                                n_shots=n_shots)[0][0]["content"]  # fmt: skip
     shown = list(context[-context_images:]) if context_images and context else []
     if shown:
         # Chat templates join adjacent items with no separator, so each text item carries its own newlines.
@@ -194,6 +231,7 @@ def eb_action_messages(
             lead = ""
         content.append({"type": "text", "text": "\n" + closing.lstrip()})
     else:
-        content.append({"type": "text", "text": "\n" + text + closing})
+        # EB's history opens with its own "\n\n The action history:"; its first-step request with a space.
+        content.append({"type": "text", "text": text + closing if context else "\n" + closing.lstrip()})
     images = [observation["head_rgb"]] + [entry.observation["head_rgb"] for entry in shown]
     return [{"role": "user", "content": content}], images

@@ -14,9 +14,11 @@ The embedding pools the hidden states at ``embedding_layer`` (HF's ``hidden_stat
 embeddings, -1 the final normed layer) over a span that starts at the prompt's first token. ``embedding_span``:
 
 * ``"observation"`` (the paper's): up to the end of the current image's tokens: the chat template's opening, the
-  instruction, the observation's description and the image (prompts.py puts these first). Causal attention makes
-  that span independent of the action list and the memory, so ``embed`` (which prefills only that span) and
-  ``act_and_embed`` give the same embedding for the same ``(O_c, I)``.
+  episode text (system prompt, action list, instruction; the compact prompt: role and instruction), the
+  observation's description and the image (prompts.py puts these first). Causal attention makes that span
+  independent of the memory and the closing, so ``embed`` (which prefills only that span; it needs the episode's
+  ``action_names`` for the full and EmbodiedBench prompts) and ``act_and_embed`` give the same embedding for the
+  same ``(O_c, I)`` and action names.
 * ``"context"``: up to the end of the memory block, which the prompt then places right after the current image
   (the compact prompt always does; the full one moves it there, ``prompts.action_messages(memory_first=True)``),
   so μ reads ``(O_c, I, c)`` and can tell what is already kept. The span's end is found by tokenizing the
@@ -25,6 +27,10 @@ embeddings, -1 the final normed layer) over a span that starts at the prompt's f
 ``prompt`` picks the prompt style (prompts.py: ``"full"``, EmbodiedBench's; ``"compact"``, a short one for small
 models) and ``describe_observation=False`` leaves the current observation's text description out, so the agent
 has only the image for what it sees now.
+
+``prefix_cache=True`` computes the episode text's KV once per episode and reuses it at every step
+(prefix_cache.py): the same tokens and embeddings, with only the rest of the prompt prefilled. ``prompt_tokens``
+counts the tokens actually prefilled (each prefix once), ``prompt_tokens_presented`` every prompt token.
 
 Decoding is greedy (EmbodiedBench runs local models at temperature 0), so batched and one-at-a-time calls give
 the same responses up to floating-point ties.
@@ -50,7 +56,8 @@ from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_
 
 from memctrl.backbones import attention, prompts
 from memctrl.backbones.decoding import parse_yes_no
-from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS, eb_action_messages
+from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS, eb_action_messages, eb_embed_messages
+from memctrl.backbones.prefix_cache import CachedBatch, PrefixCache
 from memctrl.memory import MemoryEntry
 
 DTYPES: dict[str, torch.dtype | str] = {
@@ -76,6 +83,7 @@ HF_KEYS = (
     "prompt",
     "describe_observation",
     "embedding_span",
+    "prefix_cache",
 )
 PROMPTS = (*prompts.PROMPT_STYLES, *EB_PROMPT_ENVS)
 KEEP_MAX_NEW_TOKENS = 8  # the μ_Simple answer is one word; a chat model may add a period or "Yes, because"
@@ -107,6 +115,7 @@ class HFBackbone:
             only its image.
         embedding_span: ``"observation"`` pools up to the current image (``(O_c, I)``, the paper's), ``"context"``
             up to the end of the memory (``(O_c, I, c)``); both from the one prefill.
+        prefix_cache: reuse each episode's prompt prefix KV across its steps (prefix_cache.py); the same outputs.
 
     Examples:
         >>> backbone = HFBackbone("/models/Qwen2.5-VL-7B-Instruct", dtype="bfloat16", device="cuda")  # doctest: +SKIP
@@ -131,6 +140,7 @@ class HFBackbone:
         prompt: Literal["full", "compact"] = "full",
         describe_observation: bool = True,
         embedding_span: Literal["observation", "context"] = "observation",
+        prefix_cache: bool = True,
     ) -> None:
         if dtype not in DTYPES:
             raise ValueError(f"dtype {dtype!r} is not supported; valid: {sorted(DTYPES)}")
@@ -165,9 +175,11 @@ class HFBackbone:
         self.context_images = context_images
         self.image_size = image_size
         self.prompt = prompt
-        # EmbodiedBench's prompts start as the full prompt does: the same header and image, so the same span.
+        # EmbodiedBench's prompts are laid out as the full one (episode text first, then the header and image) and
+        # ask the keep question in the full style.
         self._style = "full" if prompt in EB_PROMPT_ENVS else prompt
         self.prompt_tokens = 0  # prompt tokens prefilled so far (padding excluded): what memory costs in compute
+        self.prompt_tokens_presented = 0  # prompt tokens in the prompts, prefilled or taken from the prefix cache
         self.describe_observation = describe_observation
         self.embedding_span = embedding_span
 
@@ -211,6 +223,9 @@ class HFBackbone:
         if pad is None:
             pad = self.processor.tokenizer.pad_token_id
         self._pad_id = pad if pad is not None else self._eos_ids[0]
+        self.prefix_cache = (
+            PrefixCache(self.model, self.processor.tokenizer, embedding_layer) if prefix_cache else None
+        )
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any]) -> HFBackbone:
@@ -239,31 +254,42 @@ class HFBackbone:
         instruction: str,
         context: Sequence[MemoryEntry] = (),
         action: str | None = None,
+        *,
+        action_names: Sequence[str] | None = None,
     ) -> torch.Tensor:
         """The ``(D,)`` embedding of one observation under one instruction (one prefill, no generation). It is
-        pooled over the prompt's prefix (header and current image, plus the memory with
+        pooled over the prompt's prefix (episode text, header and current image, plus the memory with
         ``embedding_span="context"``), which precedes the response, so ``action`` never changes it and
-        ``context`` only with ``embedding_span="context"`` (``embeds_context``)."""
-        return self.embed_batch([observation], [instruction], [context])[0]
+        ``context`` only with ``embedding_span="context"`` (``embeds_context``; EmbodiedBench's prompts read
+        whether it is empty). ``action_names`` (the episode's) are required except for the compact prompt."""
+        names = None if action_names is None else [action_names]
+        return self.embed_batch([observation], [instruction], [context], names)[0]
 
     def embed_batch(
         self,
         observations: Sequence[dict[str, Any]],
         instructions: Sequence[str],
         contexts: Sequence[Sequence[MemoryEntry]] | None = None,
+        action_names: Sequence[Sequence[str]] | None = None,
     ) -> torch.Tensor:
-        """``(B, D)`` embeddings, equal to those ``act_and_embed`` gives for the same observations and
-        instructions (and contexts, which only ``embedding_span="context"`` reads)."""
+        """``(B, D)`` embeddings, equal to those ``act_and_embed`` gives for the same observations, instructions
+        and action names (and contexts, which only ``embedding_span="context"`` reads)."""
         if contexts is None:
             contexts = [()] * len(observations)
-        chats = [
-            prompts.embed_messages(
-                obs, instr, list(ctx) if self.embeds_context else None, style=self._style,
-                describe_observation=self.describe_observation,
-            )
-            for obs, instr, ctx in zip(observations, instructions, contexts, strict=True)
-        ]  # fmt: skip
-        return self._run(chats, max_new_tokens=0)[1]
+        if action_names is None:
+            action_names = [None] * len(observations)
+        rows = zip(observations, instructions, contexts, action_names, strict=True)
+        if self.prompt in EB_PROMPT_ENVS:
+            chats = [eb_embed_messages(obs, instr, ctx, names, env=self.prompt) for obs, instr, ctx, names in rows]
+        else:
+            chats = [
+                prompts.embed_messages(
+                    obs, instr, list(ctx) if self.embeds_context else None, action_names=names, style=self._style,
+                    describe_observation=self.describe_observation,
+                )
+                for obs, instr, ctx, names in rows
+            ]  # fmt: skip
+        return self._run(chats, instructions, max_new_tokens=0)[1]
 
     def act(
         self,
@@ -306,7 +332,7 @@ class HFBackbone:
                                         memory_first=self.embeds_context)  # fmt: skip
                 for obs, instr, ctx, names in rows
             ]
-        return self._run(chats, max_new_tokens=self.max_new_tokens)
+        return self._run(chats, instructions, max_new_tokens=self.max_new_tokens)
 
     def should_keep(
         self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
@@ -331,7 +357,7 @@ class HFBackbone:
             )
             for obs, instr, ctx in zip(observations, instructions, contexts, strict=True)
         ]
-        texts, _ = self._run(chats, max_new_tokens=KEEP_MAX_NEW_TOKENS, pool=False)
+        texts, _ = self._run(chats, instructions, max_new_tokens=KEEP_MAX_NEW_TOKENS, pool=False)
         return [parse_yes_no(text) is True for text in texts]
 
     def reseed(self, seed: int) -> None:
@@ -340,27 +366,36 @@ class HFBackbone:
     # --- one prefill, then generation from its cache -----------------------------------------------------------
 
     def _run(
-        self, chats: list[prompts.ChatPrompt], max_new_tokens: int, *, pool: bool = True
+        self,
+        chats: list[prompts.ChatPrompt],
+        instructions: Sequence[str],
+        max_new_tokens: int,
+        *,
+        pool: bool = True,
     ) -> tuple[list[str], torch.Tensor]:
         """Responses of up to ``max_new_tokens`` tokens (0: none) and the ``(B, D)`` embeddings (``pool=False``:
         the keep question, whose span the embedding span does not describe, pools the current image)."""
         texts = self._template(chats)
         inputs = self._encode(chats, texts)
-        self.prompt_tokens += int(inputs["attention_mask"].sum())
         ends = self._context_ends(chats, texts, inputs) if pool and self.embeds_context else None
         prompt_len = inputs["input_ids"].shape[1]
+        reused = self._cached_prefixes(chats, instructions, texts, inputs)
+        mask = inputs["attention_mask"]
+        self.prompt_tokens_presented += int(mask.sum())
+        self.prompt_tokens += int(mask[:, reused.length :].sum()) if reused else int(mask.sum())
         with torch.inference_mode():
             prefill = self.model.generate(
-                **inputs, generation_config=self._generation_config(1, prefill=True)
+                **inputs,
+                **({"cache": reused.cache} if reused else {}),
+                generation_config=self._generation_config(1, prefill=True),
             )
-            # (B, L, D): the prompt's hidden states at embedding_layer, from the one prefill forward.
+            # (B, L - C, D): the hidden states at embedding_layer of the positions not taken from the cache.
             hidden = prefill.hidden_states[0][self.embedding_layer]
-            pooled = self._pool(hidden, inputs["input_ids"], inputs["attention_mask"], ends)  # (B, D)
+            pooled = self._pool(hidden, inputs["input_ids"], mask, ends, reused)  # (B, D)
             sequences, cache = prefill.sequences, prefill.cache  # (B, L + 1): the prompt and token 1
             del prefill, hidden  # free the (B, L, D) hidden states before decoding
             tokens = sequences[:, prompt_len:]  # (B, 1)
             if max_new_tokens > 1 and not self._ended(tokens).all():
-                mask = inputs["attention_mask"]
                 rest = self.model.generate(
                     input_ids=sequences,
                     attention_mask=torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1),
@@ -371,6 +406,19 @@ class HFBackbone:
         texts = [self._decode(row) for row in tokens] if max_new_tokens else [""] * len(chats)
         # Cloned outside inference mode: callers store it and feed it to the head under autograd.
         return texts, pooled.to(device="cpu", dtype=torch.float32).clone()
+
+    def _cached_prefixes(
+        self, chats: list[prompts.ChatPrompt], instructions: Sequence[str], texts: list[str], inputs
+    ) -> CachedBatch | None:
+        """The prefix cache for this batch (None without ``prefix_cache``); counts the prefixes prefilled."""
+        if self.prefix_cache is None:
+            return None
+        leads = [prompts.episode_lead(messages, instruction, self._style)
+                 for (messages, _), instruction in zip(chats, instructions, strict=True)]  # fmt: skip
+        before = self.prefix_cache.prefilled
+        reused = self.prefix_cache.batch(texts, leads, inputs["input_ids"], inputs["attention_mask"])
+        self.prompt_tokens += self.prefix_cache.prefilled - before
+        return reused
 
     def _template(self, chats: list[prompts.ChatPrompt]) -> list[str]:
         return [
@@ -400,7 +448,8 @@ class HFBackbone:
         """
         prefixes = []
         for (messages, _), text in zip(chats, texts, strict=True):
-            memory = messages[0]["content"][2]["text"].strip()
+            content = messages[0]["content"]
+            memory = content[[item["type"] for item in content].index("image") + 1]["text"].strip()
             cut = text.find(memory)
             if cut < 0:
                 raise RuntimeError(
@@ -441,9 +490,11 @@ class HFBackbone:
         input_ids: torch.Tensor,
         attention_mask: torch.Tensor,
         end: torch.Tensor | None = None,
+        reused: CachedBatch | None = None,
     ) -> torch.Tensor:
-        """Pool ``(B, L, D)`` hidden states over each row's span: first real token .. ``end`` (``(B,)``; ``None``:
-        the last current-image token)."""
+        """Pool the ``(B, L - C, D)`` hidden states of the positions not taken from the cache (C = 0 without one)
+        over each row's span: first real token .. ``end`` (``(B,)``; ``None``: the last current-image token). With
+        a cache the span's prefix part comes from the cache entry's sum (mean pooling)."""
         positions = torch.arange(input_ids.shape[1], device=input_ids.device)  # (L,)
         is_image = input_ids == self.image_token_id  # (B, L)
         if not is_image.any(dim=1).all():
@@ -455,10 +506,17 @@ class HFBackbone:
             # The current image's run ends where the first non-image token after its start is.
             after = (positions >= first_image) & ~is_image
             end = torch.where(after.any(dim=1), after.int().argmax(dim=1) - 1, input_ids.shape[1] - 1)  # (B,)
+        offset = reused.length if reused else 0
         if self.pooling == "last":
-            return hidden[torch.arange(hidden.shape[0], device=hidden.device), end]
-        span = (attention_mask.bool() & (positions <= end[:, None])).unsqueeze(-1)  # (B, L, 1)
-        return (hidden.float() * span).sum(dim=1) / span.sum(dim=1)  # summed in float32, not bf16
+            return hidden[torch.arange(hidden.shape[0], device=hidden.device), end - offset]
+        span = attention_mask.bool() & (positions <= end[:, None])  # (B, L)
+        if reused is None:
+            total, count = 0.0, 0
+        else:  # the prefix's tokens are summed in its cache entry; take only the tokens after it here
+            span &= positions >= reused.starts[:, None]
+            total, count = reused.hidden_sums, reused.counts[:, None]
+        span = span[:, offset:].unsqueeze(-1)  # (B, L - C, 1)
+        return ((hidden.float() * span).sum(dim=1) + total) / (span.sum(dim=1) + count)  # float32, not bf16
 
     def _ended(self, tokens: torch.Tensor) -> torch.Tensor:
         return torch.isin(tokens, torch.tensor(self._eos_ids, device=tokens.device)).any(dim=1)

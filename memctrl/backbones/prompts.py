@@ -13,19 +13,24 @@ What MemCtrl changes (paper, section "MLLM Prompts & Decoder Modifications"):
 * the history is the memory: only the steps the gate kept, each with what the agent saw there (its description),
   the action and the env feedback; optionally the images of the last ``k`` kept observations.
 
-Layout of the user turn, and why: ``[header text, current image, body text, (context images, closing text)]``.
-The header holds the instruction and the current observation's description and comes *before* everything that
-changes with the episode or the memory (action list, memory). With causal attention the prompt's hidden states
-up to the end of the current image therefore depend on ``(O_c, I)`` only, so the embedding the memory head reads
-(pooled over that span, see ``memctrl.backbones.hf``) is the same whether it comes from the acting prompt or
-from :func:`embed_messages`, and the image's special tokens make that span tokenize identically in both.
+Layout of the user turn, and why: ``[episode text and header, current image, body text, (context images,
+closing text)]``. The episode text (:func:`episode_text`: the system prompt with this episode's skills and action
+list, then the instruction) is the same at every step of an episode, so it comes first: ``HFBackbone`` computes its
+KV cache once per episode and reuses it (``prefix_cache``, ``memctrl.backbones.prefix_cache``). The header (the
+current observation's description, in the same text item: Gemma's chat template trims each item, which would
+glue the two together) and the current image come next, then what changes with the memory. With
+causal attention the prompt's hidden states up to the end of the current image therefore depend on ``(O_c, I)``
+and the episode's action names only, so the embedding the memory head reads (pooled over that span, see
+``memctrl.backbones.hf``) is the same whether it comes from the acting prompt or from :func:`embed_messages`
+(given the same action names), and the image's special tokens make that span tokenize identically in both.
 
 Two prompt styles (``HFBackbone(prompt=...)``): ``"full"`` is the EmbodiedBench-shaped prompt above; ``"compact"``
 (:data:`COMPACT_ROLE`) is a short one any model can use, sized for small agents trained here (``memctrl.agent``):
 a role line, the instruction, the step number and the observation's description, the current image, the memory as
 a history (:func:`render_history`), the action names and a one-line answer format (``executable_plan: [<action
-name>]``, which ``decode_plan`` decodes by name). It keeps the header-and-image-first layout, and it places the
-memory right after the image. The full prompt does that only with ``memory_first=True`` (``HFBackbone``'s
+name>]``, which ``decode_plan`` decodes by name). Its layout is the one the trained agent learnt (unchanged): the
+header and image first, the memory right after the image; its episode-constant lead is only the role line and the
+instruction (:func:`compact_lead`). The full prompt does that only with ``memory_first=True`` (``HFBackbone``'s
 ``embedding_span="context"``, whose embedding pools up to the end of the memory block, so it reads
 ``(O_c, I, c)`` and still nothing that follows). ``describe_observation=False`` leaves the current observation's
 description out of the header (the context's entries keep theirs: they are the memory's only record of what was
@@ -50,6 +55,7 @@ ChatPrompt = tuple[list[dict[str, Any]], list[np.ndarray]]
 PROMPT_STYLES = ("full", "compact")
 COMPACT_ROLE = "You are a robot in a house of rooms. Choose the next action for the instruction."
 COMPACT_ANSWER = "executable_plan: [{action}]"  # decode_plan reads the bracketed name
+HEADER_START = "\n\n## Current"  # the full-style header's opening, which ends the episode text
 
 ROLE = (
     "## You are a robot operating in a home. Given a task, you must accomplish the task using a defined set of "
@@ -165,27 +171,32 @@ def render_context(context: Sequence[MemoryEntry]) -> str:
     return "\n".join(lines)
 
 
+def compact_lead(instruction: str) -> str:
+    """The compact prompt's opening, the same at every step of an episode: the role line and the instruction."""
+    return f"{COMPACT_ROLE}\nInstruction: {instruction.rstrip('.')}."
+
+
 def observation_header(
     observation: dict[str, Any], instruction: str, *, style: str = "full", describe_observation: bool = True
 ) -> str:
-    """The text before the current image: the instruction and the current observation's description.
+    """The text right before the current image.
 
-    ``"compact"`` opens with :data:`COMPACT_ROLE` and gives the step number (``observation["env_step"]``), which
-    the full prompt leaves to the memory's step labels.
+    ``"full"``: the current observation's description (the instruction is in the episode text before it, see
+    :func:`episode_text`). ``"compact"`` opens with :func:`compact_lead` (role and instruction) and gives the step
+    number (``observation["env_step"]``), which the full prompt leaves to the memory's step labels.
     """
     _check_style(style)
     description = observation.get("description") if describe_observation else None
     if style == "compact":
-        text = f"{COMPACT_ROLE}\nInstruction: {instruction.rstrip('.')}."
+        text = compact_lead(instruction)
         if "env_step" in observation:
             text += f"\nStep {observation['env_step']}."
         if description:
             text += f"\nObservation: {description}"
         return text + "\nView:"
-    text = f"## Human instruction: {instruction.rstrip('.')}."
     if description:
-        text += f"\n## Current observation: {description}"
-    return text + "\n## Current view:"
+        return f"{HEADER_START} observation: {description}\n## Current view:"
+    return f"{HEADER_START} view:"
 
 
 def render_history(context: Sequence[MemoryEntry]) -> str:
@@ -257,6 +268,11 @@ def compact_answer(action: str) -> str:
     return COMPACT_ANSWER.format(action=action)
 
 
+def episode_text(instruction: str, action_names: Sequence[str]) -> str:
+    """The full prompt's opening, the same at every step of an episode: :func:`system_prompt` and the instruction."""
+    return system_prompt(action_names) + f"\n\n## Now the human instruction is: {instruction.rstrip('.')}."
+
+
 def system_prompt(action_names: Sequence[str]) -> str:
     """EmbodiedBench's system prompt shape for ``action_names``, with the paper's Important Rules."""
     return "\n\n".join(
@@ -316,9 +332,9 @@ def action_messages(
         )
     instruction = instruction.rstrip(".")
     last = len(action_names) - 1
-    body = system_prompt(action_names) + f"\n\n## Now the human instruction is: {instruction}."
+    body = ""  # what follows the current image (and the memory block, with memory_first)
     if context and not memory_first:
-        body += "\n\n## Your memory (the steps you chose to remember, oldest first):\n" + render_context(
+        body = "\n\n## Your memory (the steps you chose to remember, oldest first):\n" + render_context(
             context
         )
     if context:
@@ -337,19 +353,20 @@ def action_messages(
         )
     closing += "\n\n" + JSON_FORMAT
     shown = list(context[-context_images:]) if context_images and context else []
-    header = observation_header(observation, instruction, describe_observation=describe_observation)
-    content: list[dict[str, Any]] = [{"type": "text", "text": header}, {"type": "image"}]
-    if memory_first:
-        content.append({"type": "text", "text": memory_block(context)})
+    content = embed_messages(
+        observation, instruction, context if memory_first else None, action_names=action_names,
+        describe_observation=describe_observation,
+    )[0][0]["content"]  # fmt: skip
     if shown:
         # Chat templates join adjacent items with no separator, so each text item carries its own newlines.
-        text = body + "\n\n## Images of your last remembered observations:"
+        text = ("" if memory_first else body + "\n\n") + "## Images of your last remembered observations:"
         for entry in shown:
             content += [{"type": "text", "text": f"{text}\nStep {entry.step}:"}, {"type": "image"}]
             text = ""
         content.append({"type": "text", "text": "\n" + closing})
     else:
-        content.append({"type": "text", "text": body + "\n\n" + closing})
+        # After the memory block (which ends with a newline) the text starts with a word, see memory_block.
+        content.append({"type": "text", "text": closing if memory_first else body + "\n\n" + closing})
     images = [observation["head_rgb"]] + [entry.observation["head_rgb"] for entry in shown]
     return [{"role": "user", "content": content}], images
 
@@ -359,16 +376,28 @@ def embed_messages(
     instruction: str,
     context: Sequence[MemoryEntry] | None = None,
     *,
+    action_names: Sequence[str] | None = None,
     style: str = "full",
     describe_observation: bool = True,
 ) -> ChatPrompt:
-    """The prefix of :func:`action_messages` that the embedding is pooled over: header and current image, and the
-    memory block too when ``context`` is given (``embedding_span="context"``; the acting prompt must then place
-    the memory first)."""
+    """The prefix of :func:`action_messages` that the embedding is pooled over: (full style) the episode text, then
+    the header and current image, and the memory block too when ``context`` is given (``embedding_span="context"``;
+    the acting prompt must then place the memory first).
+
+    The full style's episode text holds the action list, so it needs the episode's ``action_names``; the compact
+    style ignores them (its action names follow the memory).
+    """
     header = observation_header(
         observation, instruction, style=style, describe_observation=describe_observation
     )
-    content = [{"type": "text", "text": header}, {"type": "image"}]
+    if style == "full":
+        if not action_names:
+            raise ValueError(
+                "the full prompt opens with the episode's action list, so its embedding needs action_names "
+                "(the episode's language_skill_set); got none"
+            )
+        header = episode_text(instruction, action_names) + header
+    content: list[dict[str, Any]] = [{"type": "text", "text": header}, {"type": "image"}]
     if context is not None:
         content.append({"type": "text", "text": memory_block(context, style)})
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
@@ -384,8 +413,10 @@ def keep_messages(
 ) -> ChatPrompt:
     """The μ_Simple question: should the current observation be stored in memory? (answer: yes or no).
 
-    The paper's simple baseline queries the MLLM itself for ``b`` instead of training a head. The prompt starts
-    with the same header and image as :func:`action_messages`.
+    The paper's simple baseline queries the MLLM itself for ``b`` instead of training a head. The compact prompt
+    starts with the same header and image as :func:`action_messages`; the full one opens with its own
+    episode-constant text (role, what the memory is, the instruction), then the header, the image, the memory
+    and the question.
     """
     header = observation_header(
         observation, instruction, style=style, describe_observation=describe_observation
@@ -395,20 +426,27 @@ def keep_messages(
             "Only stored observations are shown to you later. Should the current observation be stored in "
             "memory? Answer yes or no."
         )
-    else:
-        body = (
-            f"{ROLE}\n\nYou keep a memory of past observations. Only the observations you store are shown to you "
-            f"at later steps, and your memory holds only a few, so store an observation only if it will help you "
-            f"carry out the instruction later (for example, it shows an object or a door you will need)."
-        )
-        if context:
-            body += "\n\n## Your memory (oldest first):\n" + render_context(context)
-        body += (
-            f"\n\nThe human instruction is: {instruction.rstrip('.')}. Should the current observation be stored "
-            f"in your memory? Answer with one word: yes or no."
-        )
-    content = [{"type": "text", "text": header}, {"type": "image"}, {"type": "text", "text": body}]
+        content = [{"type": "text", "text": header}, {"type": "image"}, {"type": "text", "text": body}]
+        return [{"role": "user", "content": content}], [observation["head_rgb"]]
+    lead = (
+        f"{ROLE}\n\nYou keep a memory of past observations. Only the observations you store are shown to you "
+        f"at later steps, and your memory holds only a few, so store an observation only if it will help you "
+        f"carry out the instruction later (for example, it shows an object or a door you will need)."
+        f"\n\nThe human instruction is: {instruction.rstrip('.')}."
+    )
+    body = "\n\n## Your memory (oldest first):\n" + render_context(context) if context else ""
+    body += "\n\nShould the current observation be stored in your memory? Answer with one word: yes or no."
+    content = [{"type": "text", "text": lead + header}, {"type": "image"}, {"type": "text", "text": body}]
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
+
+
+def episode_lead(messages: list[dict[str, Any]], instruction: str, style: str) -> str:
+    """The opening text of a prompt from this module or ``eb_prompts`` that stays the same through an episode
+    (what ``HFBackbone`` caches): the first text item up to the header, or the compact :func:`compact_lead`."""
+    if style == "compact":
+        return compact_lead(instruction)
+    text = messages[0]["content"][0]["text"]
+    return text[: text.rfind(HEADER_START)]
 
 
 def _check_style(style: str) -> None:

@@ -61,6 +61,8 @@ class PlannerBackbone(Backbone):
         instruction: str,
         context: Sequence[MemoryEntry] = (),
         action: str | None = None,
+        *,
+        action_names: Sequence[str] | None = None,
     ) -> torch.Tensor:
         return self.encoder(observation, instruction, context, action if self.embeds_action else None)
 
