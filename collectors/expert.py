@@ -80,8 +80,10 @@ class ExpertBuffer:
     Keyword Args:
         capacity: the most samples held.
         batch_size: samples per ``sample()``.
-        label_key: ``"label_paper"`` or ``"label_hindsight"``: the label that is balanced and exposed as ``label``
-            (and that rule's embedding column as ``embedding``).
+        label_key: ``"label_<rule>"`` (``paper``, ``hindsight``, ``counterfactual``): the label that is balanced and
+            exposed as ``label`` (and that rule's embedding column as ``embedding``, its weight column, if any, as
+            ``weight``). Counterfactual samples (``collectors.counterfactual``) live in a buffer of their own
+            with the columns ``embedding_counterfactual``, ``label_counterfactual`` and ``weight_counterfactual``.
         seed: seeds the sampler (its own generator, so sampling is reproducible).
         in_memory: sample from a RAM copy (``LazyTensorStorage``) instead of the memmap. On an idle machine
             both sample at about the same rate (``benchmarks/offline_throughput.py``: RAM over memmap
@@ -116,15 +118,21 @@ class ExpertBuffer:
     def __len__(self) -> int:
         return len(self.buffer)
 
-    def extend(self, data: TensorDict, texts: Iterable[dict[str, Any]]) -> None:
+    def extend(self, data: TensorDict, texts: Iterable[dict[str, Any]] = ()) -> None:
+        """Add ``data``'s rows, and their text rows (if any) to ``texts.jsonl``."""
         self.buffer.extend(data)
         self.directory.mkdir(parents=True, exist_ok=True)
-        with open(self.directory / "texts.jsonl", "a") as f:
-            for row in texts:
-                f.write(json.dumps(row) + "\n")
+        rows = [json.dumps(row) + "\n" for row in texts]
+        if rows:
+            with open(self.directory / "texts.jsonl", "a") as f:
+                f.writelines(rows)
 
     def labels(self) -> torch.Tensor:
         return self.storage[: len(self)][self.label_key].reshape(-1)
+
+    def prioritize(self, priorities: torch.Tensor) -> None:
+        """Draw each sample with probability proportional to ``priorities`` (``(N,)``, one per sample held)."""
+        self.buffer.update_priority(torch.arange(len(self)), priorities)
 
     def balance(self) -> dict[str, float]:
         """Set each sample's priority to 1 / (its class's frequency): balanced draws. Returns the class counts."""
@@ -136,15 +144,19 @@ class ExpertBuffer:
                 f"expert buffer has {positives:.0f} positive and {negatives:.0f} negative {self.label_key} samples; "
                 "both classes are needed: raise expert.p_random (more failures) or collect more episodes"
             )
-        weights = torch.where(labels > 0.5, 1.0 / positives, 1.0 / negatives)
-        self.buffer.update_priority(torch.arange(len(labels)), weights)
+        self.prioritize(torch.where(labels > 0.5, 1.0 / positives, 1.0 / negatives))
         return {"positives": positives, "negatives": negatives}
 
     def sample(self) -> TensorDict:
-        """A class-balanced batch, with the rule's label as ``label`` and its embedding as ``embedding``."""
+        """A batch drawn by the priorities (class-balanced after ``balance``), with the rule's label as ``label``,
+        its embedding as ``embedding`` and, where the rule stores one (``weight_<rule>``), its sample weight as
+        ``weight``."""
         batch = self.buffer.sample()
         batch["label"] = batch[self.label_key]
         batch["embedding"] = batch[self.label_key.replace("label_", "embedding_", 1)]
+        weight_key = self.label_key.replace("label_", "weight_", 1)
+        if weight_key in batch.keys():
+            batch["weight"] = batch[weight_key]
         return batch
 
     def save(self) -> None:

@@ -46,6 +46,18 @@ online:
   grad_clip: 1.0                      # max grad norm
   init: head_hindsight                # scratch | head_paper | head_hindsight: REINFORCE fine-tunes that head
                                       # (from scratch it collapses; docs/results.md)
+  algorithm: reinforce                # reinforce (head_rl) | counterfactual (head_cpi: counterfactual policy
+                                      # iteration, counterfactual.rounds rounds; needs init=scratch)
+
+counterfactual:                       # labels from replays with one keep decision flipped (docs/counterfactual.md)
+  episodes_per_subset: 0              # branched train episodes per subset and round; 0 = off (no head_counterfactual)
+  behaviour_rate: 0.4                 # keep probability of round 0's random behaviour gate
+  branch: snapshot                    # snapshot (deepcopy the env every step) | replay (reset, cached prefix)
+  stop_on_rejoin: true                # end a branch once it rejoins the factual run (the same Δ, fewer steps)
+  zero_weight: 0.0                    # weight of a step whose Δ is 0 (label 0); |Δ| otherwise
+  weighting: priority                 # priority (draws ∝ weight, plain BCE) | loss (uniform draws, weighted BCE)
+  rounds: 3                           # policy iteration (online.algorithm=counterfactual): rounds, the first random
+  round_eval_episodes: 0              # val episodes per subset scoring each round's head; 0 = off
 
 collector:
   num_workers: 1                      # processes collecting online episodes (torchrl MultiSyncCollector when > 1)

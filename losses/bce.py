@@ -2,7 +2,8 @@
 
 The mirror of ``MemoryReinforceLoss`` line for line: same attribute names, same order, torchrl ``LossModule``
 conventions. The paper trains μ with BCE and Adam (lr 1e-3) on class-balanced expert labels; ``class_weight``
-re-weights each batch so both classes count equally even when the sampler does not balance them.
+re-weights each batch so both classes count equally even when the sampler does not balance them, and
+``sample_weight`` multiplies each sample's term by its own weight (the counterfactual labels' |Δ|).
 """
 
 from __future__ import annotations
@@ -21,13 +22,15 @@ CLASS_WEIGHTS = ("balanced", "none")
 
 
 class MemoryBCELoss(LossModule):
-    """``loss_bce = BCE(μ(e), y)``, each sample weighted by its class (``"balanced"``: ``N / (2 N_class)``).
+    """``loss_bce = w · BCE(μ(e), y)``, each sample weighted by its class (``"balanced"``: ``N / (2 N_class)``) and,
+    with ``sample_weight``, by its own weight ``w``.
 
     Args:
         actor_network: μ as a Bernoulli ``ProbabilisticActor`` (``memctrl.heads.make_memory_actor``).
 
     Keyword Args:
         class_weight: ``"balanced"`` weights the classes equally within each batch; ``"none"`` does not.
+        sample_weight: multiply each sample's term by the input's ``weight`` (``(..., 1)``, non-negative).
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
 
     Examples:
@@ -44,9 +47,11 @@ class MemoryBCELoss(LossModule):
 
         Attributes:
             label: the expert label y ∈ {0, 1} (float, ``(..., 1)``).
+            weight: the per-sample weight w (float, ``(..., 1)``), read only with ``sample_weight=True``.
         """
 
         label: NestedKey = "label"
+        weight: NestedKey = "weight"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -58,6 +63,7 @@ class MemoryBCELoss(LossModule):
         actor_network: ProbabilisticTensorDictSequential,
         *,
         class_weight: Literal["balanced", "none"] = "balanced",
+        sample_weight: bool = False,
         reduction: Literal["mean", "sum", "none"] = "mean",
     ) -> None:
         if class_weight not in CLASS_WEIGHTS:
@@ -65,12 +71,14 @@ class MemoryBCELoss(LossModule):
         super().__init__()
         self.actor_network = actor_network
         self.class_weight = class_weight
+        self.sample_weight = sample_weight
         self.reduction = reduction
 
     @property
     def in_keys(self) -> list[NestedKey]:
         # A live property, so set_keys(...) is always reflected: torchrl's own loss modules resolve keys the same way.
-        return [*self.actor_network.in_keys, self.tensor_keys.label]
+        weight = [self.tensor_keys.weight] if self.sample_weight else []
+        return [*self.actor_network.in_keys, self.tensor_keys.label, *weight]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator: labels are given
@@ -83,6 +91,8 @@ class MemoryBCELoss(LossModule):
             weight = (
                 torch.where(label > 0.5, 0.5 / positives, 0.5 / (label.numel() - positives)) * label.numel()
             )
+        if self.sample_weight:
+            weight = weight * tensordict.get(self.tensor_keys.weight).float()  # (..., 1)
         dist = self.actor_network.get_dist(tensordict)
         logits = dist.logits  # (..., 1)
         bce = binary_cross_entropy_with_logits(logits, label, reduction="none")

@@ -10,9 +10,11 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from memctrl.errors import ConfigError
 from memctrl.factories import BACKBONE_KINDS, ENV_KINDS, EXPERT_KINDS
 from memctrl.labels import LABEL_RULES
-from memctrl.methods import METHODS, STAGES, check_methods, trained_by
+from memctrl.methods import METHODS, ONLINE_ALGORITHMS, STAGES, check_methods, trained_by
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "")
+BRANCHES = ("snapshot", "replay")  # collectors.counterfactual.BRANCHES (not imported: it loads BabyAI-EB)
+WEIGHTINGS = ("priority", "loss")
 
 
 def _choice(value: Any, valid: tuple | list, name: str) -> None:
@@ -23,6 +25,25 @@ def _choice(value: Any, valid: tuple | list, name: str) -> None:
 def offline_heads(cfg: DictConfig) -> list[str]:
     """The heads the offline stage trains: one per label rule in ``expert.labels``."""
     return [name for name in trained_by("offline") if METHODS[name].labels in cfg.expert.labels]
+
+
+def stage_heads(cfg: DictConfig, stage: str) -> list[str]:
+    """The heads ``stage`` trains under ``cfg``: the offline heads of ``expert.labels``, ``head_counterfactual``
+    when ``counterfactual.episodes_per_subset > 0``, and the online head of ``online.algorithm``."""
+    if stage == "offline":
+        return offline_heads(cfg)
+    if stage == "counterfactual":
+        return trained_by(stage) if cfg.counterfactual.episodes_per_subset > 0 else []
+    if stage == "online":
+        return [name for name in trained_by(stage) if METHODS[name].algorithm == cfg.online.algorithm]
+    return []
+
+
+def pipeline_stages(cfg: DictConfig) -> tuple[str, ...]:
+    """The stages of this run, in order: ``agent`` first when the config trains its own agent (a ``pretrain:``
+    block); ``counterfactual`` only when it is on (``counterfactual.episodes_per_subset > 0``)."""
+    stages = [s for s in STAGES if s != "counterfactual" or cfg.counterfactual.episodes_per_subset > 0]
+    return ("agent", *stages) if trains_own_agent(cfg) else tuple(stages)
 
 
 def trains_own_agent(cfg: DictConfig) -> bool:
@@ -44,8 +65,8 @@ def validate_config(cfg: DictConfig) -> None:
     from losses.reinforce import BASELINES
     from memctrl.envs.babyai import EVAL_EPISODES, SUBSETS
 
-    _choice(cfg.stage, ("all", "agent", *STAGES) if trains_own_agent(cfg) else ("all", *STAGES), "stage")
-    stages = ("agent", *STAGES) if trains_own_agent(cfg) else STAGES
+    stages = pipeline_stages(cfg)
+    _choice(cfg.stage, ("all", *stages), "stage")
     _choice(cfg.restart_stage, (None, *stages), "restart_stage")
     _choice(cfg.env.kind, ENV_KINDS, "env.kind")
     _choice(cfg.backbone.kind, BACKBONE_KINDS, "backbone.kind")
@@ -76,14 +97,25 @@ def validate_config(cfg: DictConfig) -> None:
         )
 
     check_methods(list(cfg.eval.methods), babyai=babyai)
-    trained = {*offline_heads(cfg), *trained_by("online")}
+    _choice(cfg.online.algorithm, ONLINE_ALGORITHMS, "online.algorithm")
+    _validate_counterfactual(cfg, babyai)
+    trained = {name for stage in STAGES for name in stage_heads(cfg, stage)}
     for name in cfg.eval.methods:
-        if METHODS[name].kind == "head" and name not in trained:
+        method = METHODS[name]
+        if method.kind != "head" or name in trained:
+            continue
+        if method.stage == "offline":
             raise ConfigError(
-                f"eval.methods has {name!r}, trained on {METHODS[name].labels} labels, which "
-                f"expert.labels={list(labels)} does not train: add {METHODS[name].labels!r} to expert.labels or "
+                f"eval.methods has {name!r}, trained on {method.labels} labels, which "
+                f"expert.labels={list(labels)} does not train: add {method.labels!r} to expert.labels or "
                 f"remove {name!r} (and the random controls of it) from eval.methods"
             )
+        if method.stage == "counterfactual":
+            fix = "set counterfactual.episodes_per_subset > 0"
+        else:
+            fix = f"set online.algorithm={method.algorithm} (it is {cfg.online.algorithm})"
+        raise ConfigError(f"eval.methods has {name!r}, which this config does not train: {fix}, or remove {name!r} "
+                          f"(and the random controls of it) from eval.methods")  # fmt: skip
     _choice(cfg.online.init, ("scratch", *offline_heads(cfg)), "online.init")
     _choice(cfg.online.baseline, BASELINES, "online.baseline")
     group, num_envs = cfg.online.group_size, cfg.env.num_envs
@@ -121,3 +153,37 @@ def validate_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not 0.0 <= value <= 1.0:
             raise ConfigError(f"{key} must lie in [0, 1], got {value}")
+
+
+def _validate_counterfactual(cfg: DictConfig, babyai: bool) -> None:
+    """The ``counterfactual:`` block, and ``online.algorithm=counterfactual``'s needs."""
+    block = cfg.counterfactual
+    n = block.episodes_per_subset
+    if not isinstance(n, int) or n < 0:
+        raise ConfigError(f"counterfactual.episodes_per_subset must be an int >= 0 (0 = off), got {n!r}")
+    if cfg.online.algorithm == "counterfactual" and n == 0:
+        raise ConfigError("online.algorithm=counterfactual collects counterfactual.episodes_per_subset branched "
+                          "episodes per subset each round: set it > 0")  # fmt: skip
+    if cfg.online.algorithm == "counterfactual" and cfg.online.init != "scratch":
+        raise ConfigError(f"online.algorithm=counterfactual trains head_cpi from scratch; online.init="
+                          f"{cfg.online.init!r} is REINFORCE's: set online.init=scratch")  # fmt: skip
+    if n > 0 and not babyai:
+        raise ConfigError(
+            f"counterfactual labels replay each episode with one keep decision flipped, which needs an env that "
+            f"replays exactly (BabyAI-EB); env={cfg.env.kind} is a live simulator: set "
+            f"counterfactual.episodes_per_subset=0 and online.algorithm=reinforce"
+        )
+    _choice(block.branch, BRANCHES, "counterfactual.branch")
+    _choice(block.weighting, WEIGHTINGS, "counterfactual.weighting")
+    if not 0.0 <= block.behaviour_rate <= 1.0:
+        raise ConfigError(f"counterfactual.behaviour_rate must lie in [0, 1], got {block.behaviour_rate}")
+    if block.zero_weight < 0:
+        raise ConfigError(f"counterfactual.zero_weight must be >= 0, got {block.zero_weight}")
+    if not isinstance(block.rounds, int) or block.rounds < 1:
+        raise ConfigError(f"counterfactual.rounds must be an int >= 1, got {block.rounds!r}")
+    from memctrl.envs.babyai import EVAL_EPISODES
+
+    rounds_eval = block.round_eval_episodes
+    if not isinstance(rounds_eval, int) or not 0 <= rounds_eval <= EVAL_EPISODES:
+        raise ConfigError(f"counterfactual.round_eval_episodes must be an int in [0, {EVAL_EPISODES}] (val episodes "
+                          f"per subset; 0 = off), got {rounds_eval!r}")  # fmt: skip

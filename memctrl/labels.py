@@ -57,7 +57,7 @@ def hindsight_labels(
     context: deque[set[str]] = deque(maxlen=horizon)  # what each kept entry shows, newest last
     for t, step in enumerate(steps):
         later = {action_target(s["action"]) for s in steps[t + 1 :] if s["valid"]} - {None}
-        relevant = {name for name in step["visible"] if name in later or _names(instruction, name)}
+        relevant = {name for name in step["visible"] if name in later or names_object(instruction, name)}
         keep = bool(relevant - set().union(*context)) or step["progress"] or changes_unseen(step)
         labels.append(float(keep))
         if keep:
@@ -70,5 +70,6 @@ def changes_unseen(step: Step) -> bool:
     return step["valid"] and step["action"].startswith(UNSEEN_EFFECT_SKILLS)
 
 
-def _names(instruction: str, name: str) -> bool:
+def names_object(instruction: str, name: str) -> bool:
+    """Whether ``instruction`` names the object ``name`` as a whole word."""
     return re.search(rf"\b{re.escape(name)}\b", instruction) is not None

@@ -8,7 +8,9 @@ Every module that names a method reads it from :data:`METHODS`; nothing parses a
 
 ``eval.methods`` lists exactly the methods evaluated; a control that copies a head's keep rate needs that head
 in the list too (:func:`check_methods`). Heads are named by what trained them: ``head_paper`` (BCE on the paper's
-labels), ``head_hindsight`` (BCE on our hindsight labels), ``head_rl`` (REINFORCE).
+labels), ``head_hindsight`` (BCE on our hindsight labels), ``head_rl`` (REINFORCE), ``head_counterfactual`` (BCE on
+counterfactual labels from branched episodes of a random gate, ``collectors.counterfactual``) and ``head_cpi``
+(counterfactual policy iteration: those labels collected under the current head, refitted, for several rounds).
 """
 
 from __future__ import annotations
@@ -19,7 +21,9 @@ from typing import Literal
 
 from memctrl.errors import ConfigError
 
-STAGES = ("expert", "offline", "online", "eval")
+STAGES = ("expert", "offline", "counterfactual", "online", "eval")
+# online.algorithm: what trains the online stage's head.
+ONLINE_ALGORITHMS = ("reinforce", "counterfactual")
 
 
 @dataclass(frozen=True)
@@ -30,7 +34,8 @@ class Method:
         kind: ``"rule"``, ``"head"`` or ``"control"``.
         gate: the ``memctrl.gates.make_gate`` gate it runs.
         stage: the training stage that writes its head (heads only).
-        labels: the label rule its head is trained on (offline heads only).
+        labels: the label rule its head is trained on (offline and counterfactual heads).
+        algorithm: the ``online.algorithm`` that trains it (online heads only).
         copies: the head whose evaluated keep rate it copies (random controls only).
         ask_agent_keep: the env must also ask the agent whether to keep (μ_Simple).
         babyai_only: it needs facts only BabyAI-EB supplies (which objects a view shows).
@@ -40,6 +45,7 @@ class Method:
     gate: str
     stage: str | None = None
     labels: str | None = None
+    algorithm: str | None = None
     copies: str | None = None
     ask_agent_keep: bool = False
     babyai_only: bool = False
@@ -53,13 +59,19 @@ METHODS: dict[str, Method] = {
     "rule": Method("rule", "rule", babyai_only=True),
     "head_paper": Method("head", "head", stage="offline", labels="paper"),
     "head_hindsight": Method("head", "head", stage="offline", labels="hindsight"),
-    "head_rl": Method("head", "head", stage="online"),
+    "head_rl": Method("head", "head", stage="online", algorithm="reinforce"),
+    "head_counterfactual": Method("head", "head", stage="counterfactual", labels="counterfactual"),
+    "head_cpi": Method("head", "head", stage="online", labels="counterfactual", algorithm="counterfactual"),
     "random_paper": Method("control", "random", copies="head_paper"),
     "random_hindsight": Method("control", "random", copies="head_hindsight"),
     "random_rl": Method("control", "random", copies="head_rl"),
     "random1_paper": Method("control", "random_first", copies="head_paper"),
     "random1_hindsight": Method("control", "random_first", copies="head_hindsight"),
     "random1_rl": Method("control", "random_first", copies="head_rl"),
+    "random_counterfactual": Method("control", "random", copies="head_counterfactual"),
+    "random1_counterfactual": Method("control", "random_first", copies="head_counterfactual"),
+    "random_cpi": Method("control", "random", copies="head_cpi"),
+    "random1_cpi": Method("control", "random_first", copies="head_cpi"),
 }
 
 # The rivals in the paired table, in column order: a head must beat the strongest gates that do not learn.

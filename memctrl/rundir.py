@@ -26,16 +26,29 @@ from memctrl.errors import MemCtrlError
 LOCK_FILE = "run.lock"
 STATE_FILE = "state.json"
 # The config keys each stage's artifacts depend on ("-key" leaves a key of a block out). eval has none: each
-# method's result is cached under its own key (memctrl.evaluate.cache_key).
+# method's result is cached under its own key (memctrl.evaluate.cache_key). The online stage's keys are those of
+# its online.algorithm (ONLINE_KEYS).
+_COUNTERFACTUAL_KEYS = ("seed", "subsets", "backbone", "env", "-env.num_envs", "memory", "reward", "offline",
+                        "counterfactual")  # fmt: skip
 STAGE_KEYS: dict[str, tuple[str, ...]] = {
     "agent": ("seed", "pretrain"),
     "expert": ("seed", "subsets", "backbone", "env", "-env.num_envs", "expert", "memory.horizon",
                "checkpoint.expert_chunk"),
     "offline": ("seed", "offline", "expert.labels"),
+    # round 0 only: the random gate's episodes and the head fitted on them
+    "counterfactual": (*_COUNTERFACTUAL_KEYS, "-counterfactual.rounds", "-counterfactual.round_eval_episodes"),
     "online": ("seed", "subsets", "backbone", "env", "memory", "reward", "online", "offline.hidden_dim",
                "collector.num_workers", "collector.backend", "collector.sync"),
     "eval": (),
 }  # fmt: skip
+# Keys added after runs were recorded, with the value that does what those runs did: a finished stage recorded
+# without one reads as having run with that value, so such a run directory is still reused.
+ADDED_KEYS: dict[str, Any] = {"online.algorithm": "reinforce"}
+ONLINE_KEYS: dict[str, tuple[str, ...]] = {
+    "reinforce": STAGE_KEYS["online"],
+    # counterfactual policy iteration: the counterfactual episodes and fits, for every round
+    "counterfactual": (*_COUNTERFACTUAL_KEYS, "online.algorithm", "online.init"),
+}
 
 
 class RunLockedError(MemCtrlError, RuntimeError):
@@ -81,8 +94,9 @@ class RunLock:
 def stage_config(cfg: DictConfig, stage: str) -> dict[str, Any]:
     """The resolved values of the keys ``stage`` depends on, flat (``"online.lr": 1e-4``)."""
     flat = flatten(OmegaConf.to_container(cfg, resolve=True))
-    include = [k for k in STAGE_KEYS[stage] if not k.startswith("-")]
-    exclude = [k[1:] for k in STAGE_KEYS[stage] if k.startswith("-")]
+    keys = ONLINE_KEYS[cfg.online.algorithm] if stage == "online" else STAGE_KEYS[stage]
+    include = [k for k in keys if not k.startswith("-")]
+    exclude = [k[1:] for k in keys if k.startswith("-")]
     return {key: value for key, value in flat.items()
             if any(is_under(key, k) for k in include) and not any(is_under(key, k) for k in exclude)}  # fmt: skip
 
@@ -128,7 +142,8 @@ class RunState:
         for stage in stages:
             if stage not in self.stages:
                 continue
-            recorded, now = self.stages[stage]["config"], stage_config(cfg, stage)
+            now = stage_config(cfg, stage)
+            recorded = {**{k: v for k, v in ADDED_KEYS.items() if k in now}, **self.stages[stage]["config"]}
             differ = sorted(k for k in recorded.keys() | now.keys() if recorded.get(k) != now.get(k))
             if differ:
                 changes = "; ".join(f"{k}: {recorded.get(k)!r} -> {now.get(k)!r}" for k in differ)

@@ -7,9 +7,14 @@ What it does (the paper's method, end to end):
    labelled (paper rule: valid action or successful episode) into a memmap replay buffer.
 2. ``offline``: one head per label rule in ``expert.labels`` (``head_paper``, ``head_hindsight``) is trained with
    ``MemoryBCELoss`` (Adam, lr 1e-3) on class-balanced samples.
-3. ``online``: μ_RL (``head_rl``) is trained with ``MemoryReinforceLoss`` on complete episodes collected by torchrl's
-   ``Collector`` from ``MemoryControlEnv``, reward R = r + 1[a valid].
-4. ``eval``: every method in ``eval.methods`` (``memctrl.methods``) on the eval split of every subset, through
+3. ``counterfactual`` (on when ``counterfactual.episodes_per_subset > 0``, as in ``--config-name counterfactual``):
+   the student agent plays train episodes under a random gate, every keep decision is replayed flipped, and
+   ``head_counterfactual`` is fitted with BCE on ``1[Δ > 0]`` weighted by ``|Δ|`` (``memctrl.policy_iteration``).
+4. ``online``: μ_RL (``head_rl``) is trained with ``MemoryReinforceLoss`` on complete episodes collected by torchrl's
+   ``Collector`` from ``MemoryControlEnv``, reward R = r + 1[a valid]; or, with ``online.algorithm=counterfactual``,
+   ``head_cpi`` by counterfactual policy iteration (``counterfactual.rounds`` rounds of collecting under the head
+   and refitting).
+5. ``eval``: every method in ``eval.methods`` (``memctrl.methods``) on the eval split of every subset, through
    ``memctrl.evaluate``; ``results.json`` and ``results.md`` (laid out like the paper's Table 1, plus each head's
    paired difference from its rivals on the same episodes).
 
@@ -24,6 +29,7 @@ agent step, so the gate sees every observation; a second offline head on hindsig
 Run:
     python -m memctrl.train                                   # the CPU default (about 2 minutes on 2 cores)
     python -m memctrl.train --config-name toy                 # everything in seconds
+    python -m memctrl.train --config-name counterfactual      # + head_counterfactual (about 25 min on 2 busy cores)
     python -m memctrl.train backbone=qwen2_5_vl_7b                         # a real MLLM on a GPU
     python -m memctrl.train backbone=hf backbone.model=DIR                 # any local image-text-to-text model
 """
@@ -49,7 +55,7 @@ from collectors.online import MemoryEnvFactory, make_online_collector, shutdown_
 from losses import MemoryBCELoss, MemoryReinforceLoss
 from memctrl.agent.pretrain import AGENT_DIR, is_finished, pretrain
 from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
-from memctrl.config import offline_heads, trains_own_agent, validate_config
+from memctrl.config import offline_heads, pipeline_stages, trains_own_agent, validate_config
 from memctrl.errors import ConfigError, run_cli
 from memctrl.evaluate import evaluate_methods
 from memctrl.factories import (
@@ -62,8 +68,9 @@ from memctrl.factories import (
     needs_images,
 )
 from memctrl.heads import MemoryHead, make_memory_actor
-from memctrl.methods import METHODS, STAGES, trained_by
+from memctrl.methods import METHODS, trained_by
 from memctrl.parallel import run_jobs
+from memctrl.policy_iteration import DIRECTORY, POLICY_ITERATION, round_dir, run_policy_iteration, save_head
 from memctrl.rundir import RunLock, RunState
 
 log = logging.getLogger(__name__)
@@ -78,7 +85,12 @@ def stage_files(stage: str) -> list[str]:
     if stage == "eval":
         return ["eval", "results.json", "results.md", "sweep.png"]
     heads = trained_by(stage)
-    return [f"checkpoints/{name}.pt" for name in heads] + [f"heads/{name}" for name in heads]
+    files = [f"checkpoints/{name}.pt" for name in heads] + [f"heads/{name}" for name in heads]
+    if stage == "counterfactual":  # round 0; the online stage's policy iteration owns the later rounds
+        return [*files, f"{DIRECTORY}/round_0"]
+    if stage == "online":  # counterfactual policy iteration's rounds after the first
+        return [*files, f"{DIRECTORY}/{POLICY_ITERATION}"]
+    return files
 
 
 def discard(output_dir: Path, stage: str) -> None:
@@ -89,8 +101,8 @@ def discard(output_dir: Path, stage: str) -> None:
 
 
 def run_stages(cfg: DictConfig) -> tuple[str, ...]:
-    """The stages of this run: ``agent`` first when the config trains its own agent (a ``pretrain:`` block)."""
-    return ("agent", *STAGES) if trains_own_agent(cfg) else STAGES
+    """The stages of this run (``memctrl.config.pipeline_stages``)."""
+    return pipeline_stages(cfg)
 
 
 def stage_inputs(cfg: DictConfig, stage: str) -> dict[str, Path]:
@@ -100,6 +112,8 @@ def stage_inputs(cfg: DictConfig, stage: str) -> dict[str, Path]:
         return {"expert/buffer": output_dir / "expert" / "buffer"}
     if stage == "expert" and trains_own_agent(cfg):
         return {"agent": output_dir / AGENT_DIR / "model.safetensors"}
+    if stage == "online" and cfg.online.algorithm == "counterfactual":  # round 0: the counterfactual stage's
+        return {f"{DIRECTORY}/round_0": round_dir(output_dir, 0)}
     if stage == "online" and cfg.online.init != "scratch":
         return {f"heads/{cfg.online.init}": output_dir / "heads" / cfg.online.init}
     return {}
@@ -160,6 +174,13 @@ def train(cfg: DictConfig, *, backbone: Any = None) -> dict[str, Any]:
                 run_expert(cfg, backbone, output_dir, logger)
             elif stage == "offline":
                 run_offline(cfg, backbone, output_dir, logger)
+            elif stage == "counterfactual":
+                run_policy_iteration(cfg, backbone, output_dir, logger, rounds=1)
+                save_head(round_dir(output_dir, 0), output_dir / "heads" / "head_counterfactual")
+            elif stage == "online" and cfg.online.algorithm == "counterfactual":
+                run_policy_iteration(cfg, backbone, output_dir, logger, rounds=cfg.counterfactual.rounds)
+                last = round_dir(output_dir, cfg.counterfactual.rounds - 1)
+                save_head(last, output_dir / "heads" / "head_cpi")
             elif stage == "online":
                 run_online(cfg, backbone, output_dir, logger)
             else:

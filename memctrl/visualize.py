@@ -57,6 +57,10 @@ CURVE_PANELS = (
     ("online keep rate", "iteration", (("rollout/keep_rate", True),)),
 )  # (title, x label, ((metric, required), ...)): an optional metric missing is not worth a note
 # Filmstrip layout (px): a title band, then rows of FRAMES_PER_ROW square tiles, each with a caption below.
+ROUNDS_SIZE = (700, 450)  # px (width, height)
+ROUND_SERIES = (("success", "behaviour success (train)"), ("keep_rate", "behaviour keep rate"),
+                ("nonzero_delta", "decisions with Δ ≠ 0"), ("val_success", "head success (val)"),
+                ("val_keep_rate", "head keep rate (val)"))  # fmt: skip
 TILE_PX = 160
 CAPTION_PX = 64
 GAP_PX = 8
@@ -160,6 +164,34 @@ def plot_learning_curves(logs: Path, path: Path) -> Path:
             ax.text(x, y, note, transform=ax.transAxes, ha=ha, va=va, fontsize=7, color="0.4", wrap=True)
     fig.suptitle("MemCtrl learning curves", fontsize=11)
     fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def plot_rounds(rounds: list[dict[str, Any]], path: Path) -> Path:
+    """Counterfactual policy iteration per round: success and keep rate of the behaviour gate's episodes, the
+    fraction of decisions with Δ ≠ 0, and (when scored) each round's head on val; one ``ROUNDS_SIZE`` PNG.
+
+    Args:
+        rounds: ``memctrl.policy_iteration``'s ``rounds.json`` rows (``round``, ``success``, ``keep_rate``,
+            ``nonzero_delta``, optionally ``val_success`` and ``val_keep_rate``).
+        path: the PNG to write.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(ROUNDS_SIZE[0] / DPI, ROUNDS_SIZE[1] / DPI), dpi=DPI)
+    x = [row["round"] for row in rounds]
+    for key, label in ROUND_SERIES:
+        if all(key in row for row in rounds):
+            ax.plot(x, [100 * row[key] for row in rounds], marker="o", label=label)
+    ax.set_xticks(x)
+    ax.set_xlabel("round (0: random behaviour gate)", fontsize=8)
+    ax.set_ylabel("%", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7)
+    ax.set_title("Counterfactual policy iteration", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path

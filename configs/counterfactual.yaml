@@ -1,0 +1,16 @@
+# The CPU default plus counterfactual labels (docs/counterfactual.md): the counterfactual stage fits
+# head_counterfactual on branched episodes of a random gate, evaluated next to every head of the default.
+# python -m memctrl.train --config-name counterfactual output_dir=runs/counterfactual
+# (--config-name counterfactual_pi: counterfactual policy iteration in the online stage instead of REINFORCE)
+defaults:
+  - default
+  - _self_
+
+output_dir: outputs/counterfactual
+counterfactual:                       # chosen on the val split (docs/counterfactual.md)
+  episodes_per_subset: 200            # branched train episodes per subset
+  weighting: loss                     # uniform draws, BCE weighted by |Δ|
+eval:
+  methods: [none, complete, novelty, rule, head_paper, head_hindsight, head_rl, head_counterfactual,
+            random_hindsight, random_rl, random_counterfactual, random1_hindsight, random1_rl,
+            random1_counterfactual]
