@@ -40,6 +40,7 @@ import json
 import logging
 import shutil
 import time
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +99,11 @@ def discard(output_dir: Path, stage: str) -> None:
     for relative in stage_files(stage):
         target = output_dir / relative
         shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+
+
+def stage_seed(seed: int, stage: str) -> int:
+    """The torch seed ``stage`` starts from: a fixed function of the run's seed and the stage's name."""
+    return zlib.crc32(f"{seed}/{stage}".encode())
 
 
 def run_stages(cfg: DictConfig) -> tuple[str, ...]:
@@ -169,6 +175,9 @@ def train(cfg: DictConfig, *, backbone: Any = None) -> dict[str, Any]:
                 discard(output_dir, stage)
                 state.forget(stage)
             state.start(stage)
+            # Each stage draws from its own seed, so a stage run alone (stage=online, a resumed run) makes what
+            # the same stage makes in an all-stages run, whatever ran before it in this process.
+            torch.manual_seed(stage_seed(cfg.seed, stage))
             start = time.perf_counter()
             if stage == "expert":
                 run_expert(cfg, backbone, output_dir, logger)

@@ -129,6 +129,21 @@ def test_same_seed_same_results(toy_run, tmp_path):
     assert train(toy(tmp_path))["methods"] == results["methods"]
 
 
+def test_stages_run_one_at_a_time_make_what_one_all_stages_run_makes(toy_run, tmp_path):
+    """Each stage starts from its own seed: heads trained by separate ``stage=`` calls in one process (after other
+    work drew random numbers) equal those of the all-stages run."""
+    out, results = toy_run
+    torch.rand(7)  # whatever ran before in this process
+    for stage in ("expert", "offline", "online", "eval"):
+        train(toy(tmp_path, f"stage={stage}"))
+        torch.rand(3)
+    for name in ("head_paper", "head_hindsight", "head_rl"):
+        ours = MemoryHead.from_pretrained(tmp_path / "heads" / name).state_dict()
+        theirs = MemoryHead.from_pretrained(out / "heads" / name).state_dict()
+        assert all(torch.equal(ours[k], theirs[k]) for k in theirs), name
+    assert json.loads((tmp_path / "results.json").read_text())["methods"] == results["methods"]
+
+
 def test_corrupt_checkpoint_names_the_file_and_touches_nothing(tmp_path):
     train(toy(tmp_path, "stage=expert"))
     train(toy(tmp_path, "stage=offline", "checkpoint.offline_every=10"))
