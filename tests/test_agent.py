@@ -311,3 +311,20 @@ def test_one_prefill_per_step_on_the_trained_agent(toy_run, span):
         vision_calls.handle.remove()
     assert text_calls.lengths[0] == prompt_len and set(text_calls.lengths[1:]) <= {1}
     assert len(text_calls.lengths) <= backbone.max_new_tokens and len(vision_calls.lengths) == 1
+
+
+def test_teacher_agreement_splits_by_the_teachers_skill():
+    """An agent that always turns left agrees exactly on the teacher's left turns, and nowhere else."""
+    from memctrl.agent.play import teacher_agreement
+
+    class TurnLeft:
+        def act_and_embed(self, observations, instructions, contexts, action_names):
+            return [prompts.compact_answer("turn left")] * len(observations), torch.zeros(len(observations), 4)
+
+    rates = teacher_agreement(TurnLeft(), split="val", episodes=1, horizon=8, resolution=56)
+    by_skill = rates["by_skill"]
+    assert by_skill["turn left"]["agreement"] == 1.0
+    assert all(v["agreement"] == 0.0 for k, v in by_skill.items() if k != "turn left")
+    assert rates["right_skill"] == pytest.approx(by_skill["turn left"]["share"])
+    assert sum(v["share"] for v in by_skill.values()) == pytest.approx(1.0)
+    assert 0.0 < by_skill["turn left"]["share"] < 1.0 and set(SUBSETS) <= set(rates)

@@ -68,17 +68,22 @@ def success_rates(
 
 def teacher_agreement(
     backbone: Any, *, split: str, episodes: int, horizon: int | None = 8, resolution: int = 56, seed: int = 0
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """Per subset, the share of the teacher's steps at which the agent's decoded action is the teacher's.
 
     The teacher (``teacher.py``) plays each episode with complete memory at ``horizon``; at every step the agent is
     shown the same observation, instruction and context. States are the teacher's, so this is the behaviour-cloning
-    accuracy on val, without the compounding of the agent's own mistakes that success measures.
+    accuracy on val, without the compounding of the agent's own mistakes that success measures. ``"by_skill"``
+    splits it by the teacher's skill (``navigate to``, ``pick up``, ...): the agreement on steps where the teacher
+    used it and that skill's share of the steps; ``"right_skill"`` is the share where the agent chose the teacher's
+    skill (right or wrong object), which separates choosing what to do from copying which object to do it to.
     """
     from memctrl.agent.teacher import demonstrations
     from memctrl.backbones.decoding import decode_plan
+    from memctrl.envs.babyai.encoder import parse_skill
 
     rates, rng = {}, np.random.default_rng(seed)
+    counts, hits, same_skill = {}, {}, 0
     for subset in SUBSETS:
         env = BabyAIEBEnv(subset, split=split, seed=seed, resolution=resolution)
         demos = [
@@ -95,11 +100,18 @@ def teacher_agreement(
                 [d.observation for d in batch], [d.instruction for d in batch], [d.context for d in batch],
                 [d.action_names for d in batch],
             )  # fmt: skip
-            agree += sum(
-                decode_plan(t, d.action_names)[:1] == [d.action] for t, d in zip(texts, batch, strict=True)
-            )
+            for text, demo in zip(texts, batch, strict=True):
+                chosen = (decode_plan(text, demo.action_names) or [None])[0]
+                agree += chosen == demo.action
+                skill = parse_skill(demo.action)[0]
+                counts[skill] = counts.get(skill, 0) + 1
+                hits[skill] = hits.get(skill, 0) + (chosen == demo.action)
+                same_skill += parse_skill(chosen)[0] == skill
         rates[subset] = agree / len(demos)
     rates["mean"] = sum(rates[s] for s in SUBSETS) / len(SUBSETS)
+    total = sum(counts.values())
+    rates["by_skill"] = {k: {"agreement": hits[k] / n, "share": n / total} for k, n in sorted(counts.items())}
+    rates["right_skill"] = same_skill / total
     return rates
 
 
@@ -151,9 +163,13 @@ def main() -> None:
             backbone, split=args.split, episodes=args.episodes, horizon=args.horizon or None,
             resolution=options["image_size"],
         )  # fmt: skip
-        print(
-            json.dumps({"split": args.split, "teacher_agreement": {k: round(v, 3) for k, v in rates.items()}})
-        )
+        print(json.dumps({"split": args.split, "teacher_agreement": _rounded(rates)}))
+
+
+def _rounded(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return round(value, 3)
 
 
 if __name__ == "__main__":
