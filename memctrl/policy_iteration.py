@@ -94,9 +94,9 @@ def _rounds(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, round
         directory = output_dir / DIRECTORY / POLICY_ITERATION
         atomic_write_text(directory / "rounds.json", json.dumps(history, indent=2))
         plot_rounds(history, directory / "rounds.png")
-    backbone.reseed(
-        cfg.backbone.seed
-    )  # the agent's draws as built: later stages meet the same random numbers
+    # The agent's draws as built, so later stages meet the same random numbers. Only the planner has a seed of its
+    # own; an HF agent decodes greedily and its reseed does nothing.
+    backbone.reseed(cfg.backbone.get("seed", cfg.seed))
     return head
 
 

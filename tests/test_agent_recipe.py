@@ -56,3 +56,16 @@ def test_an_agent_trained_before_is_loaded_without_the_agent_stage(agent_run, tm
     train(agent_toy(run, f"backbone.model={out / 'agent'}", "eval.methods=[none,complete]"))
     assert list(json.loads((run / "state.json").read_text())["stages"]) == ["expert", "offline", "online", "eval"]
     assert not (run / "agent").exists()
+
+
+def test_counterfactual_labels_on_the_neural_agent(agent_run, tmp_path):
+    """The counterfactual stage branches the HF agent's episodes like the planner's and fits its head on them."""
+    out, _ = agent_run
+    run = tmp_path / "cf"
+    train(agent_toy(run, f"backbone.model={out / 'agent'}", "stage=counterfactual",
+                    "counterfactual.episodes_per_subset=1", "subsets=[base]",
+                    "counterfactual.zero_weight=0.1"))  # fmt: skip  (a toy agent's Δ is all 0: it never succeeds)
+    stats = json.loads((run / "counterfactual" / "round_0" / "stats.json").read_text())
+    assert stats["samples"] > 0 and stats["agent_calls"] >= stats["samples"]
+    head = MemoryHead.from_pretrained(run / "heads" / "head_counterfactual")
+    assert head.embedding_dim == HFBackbone(str(out / "agent"), prompt="compact", image_size=56).embedding_dim
