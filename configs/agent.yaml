@@ -24,5 +24,19 @@ backbone:
 env:
   resolution: ${pretrain.image_size}  # px: render the views at the size the agent was trained on
 
+# Sized to run end to end in 45 min on 2 CPU cores, agent training included (docs/agent.md has the measured run).
+# The default's sizes (120 expert episodes per subset, 30 x 128 REINFORCE episodes, 50 eval episodes per subset)
+# would take hours on a CPU with this agent: its episodes mostly run to the invalid-action limit.
+expert:
+  episodes_per_subset: 40             # expert episodes per subset
+online:
+  iterations: 10                      # REINFORCE batches
+  episodes_per_batch: 32              # episodes per batch
+
 eval:
-  horizons: [2, 4, 8, null]           # the horizon sweep: where complete memory's extra context hurts, and where not
+  episodes: 20                        # eval episodes per subset
+  horizons: []                        # the horizon sweep, eval.horizons=[2,4,null], quadruples eval's cost
+  methods: [none, complete, head_paper, head_rl, random_paper, random_rl, novelty, head_hindsight,
+            random_hindsight, rule, random1_paper, random1_hindsight, random1_rl]
+                                      # the default's list without simple: this agent was never taught to answer
+                                      # the keep question, so simple keeps nothing (0.0% kept, docs/agent.md)
