@@ -176,12 +176,7 @@ def _learning_rate(cfg: Any, step: int, time_used: float) -> float:
 def _actor(model, processor, cfg: Any, work: Path) -> Actor:
     """The agent as it is now, as a DAgger actor: a saved copy played through ``HFBackbone`` (greedy), its answer
     decoded by name; an unreadable answer is the empty plan, an invalid action, as in ``MemoryControlEnv``."""
-    from memctrl.backbones.hf import HFBackbone
-
-    snapshot = work / "dagger_agent"
-    _save_dir(model, snapshot)
-    processor.save_pretrained(snapshot)
-    backbone = HFBackbone(str(snapshot), **agent_backbone_kwargs(cfg))
+    backbone = _snapshot(model, processor, cfg, work / "dagger_agent")
 
     def act(observation, instruction, context, action_names) -> str:
         plan = decode_plan(backbone.act(observation, instruction, context, action_names), action_names)
@@ -192,20 +187,24 @@ def _actor(model, processor, cfg: Any, work: Path) -> Actor:
 
 def _validate(model, processor, cfg: Any, work: Path, step: int, seed: int) -> dict[str, Any]:
     """Val success with complete memory at h = 8, through ``HFBackbone`` loading a saved copy of the agent."""
-    from memctrl.backbones.hf import HFBackbone
-
     if not cfg.val_episodes:
         return {}
-    snapshot = work / "val_agent"
-    _save_dir(model, snapshot)
-    processor.save_pretrained(snapshot)
-    backbone = HFBackbone(str(snapshot), **agent_backbone_kwargs(cfg))
+    backbone = _snapshot(model, processor, cfg, work / "val_agent")
     rates = success_rates(
         backbone, split="val", episodes=cfg.val_episodes, horizon=8, resolution=cfg.image_size, seed=seed
     )
     line = " ".join(f"{k}={v:.2f}" for k, v in rates.items())
     tqdm.write(f"[pretrain] step {step}: val success (complete, h=8, {cfg.val_episodes}/subset): {line}")
     return {"step": step, **{k: round(v, 3) for k, v in rates.items()}}
+
+
+def _snapshot(model, processor, cfg: Any, directory: Path):
+    """The agent as it is now, saved to ``directory`` and loaded back through ``HFBackbone`` like any checkpoint."""
+    from memctrl.backbones.hf import HFBackbone
+
+    _save_dir(model, directory)
+    processor.save_pretrained(directory)
+    return HFBackbone(str(directory), **agent_backbone_kwargs(cfg))
 
 
 def _checkpoint(

@@ -172,14 +172,12 @@ class PrefixCache:
             for ids, pad, n in zip(input_ids, pads, lengths, strict=True)
         ]
         cache = DynamicCache()
-        layers = next(len(e.keys) for e in entries if e is not None)
-        for layer in range(layers):
+        some = next(e for e in entries if e is not None)  # any cached prefix: the layers' shapes and dtype
+        for layer in range(len(some.keys)):
+            template = some.keys[layer]  # (H_kv, P, d)
             keys, values = [], []
             for row, entry in enumerate(entries):
-                taken = max(
-                    0, length - pads[row]
-                )  # prefix tokens in the cached positions (the rest: prefilled)
-                template = next(e for e in entries if e is not None).keys[layer]  # (H_kv, P, d)
+                taken = max(0, length - pads[row])  # prefix tokens in the cached positions (the rest: prefilled)
                 key = template.new_zeros(template.shape[0], length, template.shape[2])  # pads: masked out
                 value = key.clone()
                 if taken:
@@ -188,8 +186,7 @@ class PrefixCache:
                 keys.append(key)
                 values.append(value)
             cache.update(torch.stack(keys), torch.stack(values), layer)  # (B, H_kv, C, d)
-        dim = next(e for e in entries if e is not None).hidden_sum.shape[0]
-        sums = torch.stack([e.hidden_sum if e is not None else torch.zeros(dim, device=input_ids.device)
+        sums = torch.stack([e.hidden_sum if e is not None else torch.zeros_like(some.hidden_sum)
                             for e in entries])  # fmt: skip
         return CachedBatch(
             cache=cache,
