@@ -75,6 +75,7 @@ eval:
   num_envs: 10                        # sub-episodes per batch
   novelty_threshold: 0.9              # cosine similarity below which an observation counts as new
   horizons: []                        # extra horizons for the sweep (null = unlimited); [] = no sweep
+  sweep_methods: null                 # the methods the sweep evaluates (a subset of eval.methods); null = all
 
 checkpoint:
   expert_chunk: 20                    # episodes per atomically written expert chunk

@@ -29,9 +29,9 @@ from memctrl.report import paired_table
 from memctrl.rundir import flatten, is_under
 
 # Config keys that may differ between runs being pooled: the seed itself, where the run wrote, how it ran, and
-# the horizon sweep (extra columns, not the main table).
+# the horizon sweep (extra columns and the methods in them, not the main table).
 FREE_KEYS = {"seed", "output_dir", "stage", "restart_stage", "progress", "torch_threads", "collector", "logger",
-             "viz", "eval.horizons", "checkpoint", "hydra"}  # fmt: skip
+             "viz", "eval.horizons", "eval.sweep_methods", "checkpoint", "hydra"}  # fmt: skip
 
 
 def load_runs(paths: list[Path]) -> list[dict[str, Any]]:

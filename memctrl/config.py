@@ -47,17 +47,19 @@ def pipeline_stages(cfg: DictConfig) -> tuple[str, ...]:
 
 
 def trains_own_agent(cfg: DictConfig) -> bool:
-    """Whether the run trains BabyAI-EB's neural agent first (a ``pretrain:`` block and no other model given).
+    """Whether the run trains BabyAI-EB's neural agent first: a ``pretrain:`` block, and ``backbone.model`` null
+    or ``<output_dir>/agent`` (where the ``agent`` stage saves it); ``backbone.model=DIR`` runs an agent trained
+    before instead."""
+    return "pretrain" in cfg and cfg.backbone.model in (None, str(Path(cfg.output_dir) / "agent"))
 
-    Such a run's ``backbone.model`` is ``<output_dir>/agent`` (set here when it is null), where the ``agent``
-    stage saves the agent; ``backbone.model=DIR`` runs an agent trained before instead.
-    """
-    if "pretrain" not in cfg:
-        return False
-    own = str(Path(cfg.output_dir) / "agent")
-    if cfg.backbone.model is None:
-        cfg.backbone.model = own
-    return cfg.backbone.model == own
+
+def resolve_own_agent(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with an own-agent run's null ``backbone.model`` set to ``<output_dir>/agent``, the directory the
+    ``agent`` stage trains into, so every later stage loads it like any checkpoint. ``train`` and ``evaluate``
+    call it first; it changes nothing in any other config."""
+    if trains_own_agent(cfg) and cfg.backbone.model is None:
+        cfg.backbone.model = str(Path(cfg.output_dir) / "agent")
+    return cfg
 
 
 def validate_config(cfg: DictConfig) -> None:
@@ -77,7 +79,7 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError(f"backbone=planner reads BabyAI-EB's symbols; with env={cfg.env.kind} use backbone=hf")
     if cfg.expert.kind == "oracle" and not babyai:
         raise ConfigError(f"expert=oracle is BabyAI-EB's; with env={cfg.env.kind} use expert=openai or expert=hf")
-    if cfg.backbone.kind == "hf" and not cfg.backbone.model:
+    if cfg.backbone.kind == "hf" and not cfg.backbone.model and not trains_own_agent(cfg):
         raise ConfigError("backbone=hf needs backbone.model=<hub id or local directory>")
     if cfg.expert.kind == "hf" and not cfg.expert.backbone.model:
         raise ConfigError("expert=hf needs expert.backbone.model=<hub id or local directory>")
@@ -143,6 +145,16 @@ def validate_config(cfg: DictConfig) -> None:
             f"eval.episodes={cfg.eval.episodes}: each BabyAI-EB eval split holds {EVAL_EPISODES} episodes; "
             f"choose eval.episodes in [1, {EVAL_EPISODES}]"
         )
+    swept = cfg.eval.sweep_methods
+    if swept is not None and cfg.eval.horizons:  # checked where a sweep runs
+        for name in swept:
+            if name not in cfg.eval.methods:
+                raise ConfigError(f"eval.sweep_methods has {name!r}, which eval.methods does not evaluate; valid: "
+                                  f"a subset of eval.methods={list(cfg.eval.methods)}")  # fmt: skip
+            copies = METHODS[name].copies
+            if copies is not None and copies not in swept:
+                raise ConfigError(f"eval.sweep_methods has {name!r}, which plays at {copies!r}'s keep rate: add "
+                                  f"{copies!r} to eval.sweep_methods or remove {name!r}")  # fmt: skip
     for h in [cfg.memory.horizon, *cfg.eval.horizons]:
         if h is not None and (not isinstance(h, int) or h < 1):
             raise ConfigError(f"a horizon must be a positive int or null (unlimited), got {h!r}")

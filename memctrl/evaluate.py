@@ -64,9 +64,11 @@ def evaluate_methods(
     horizons = list(cfg.eval.horizons)
     if horizons and cfg.memory.horizon not in horizons:
         horizons = sorted(horizons + [cfg.memory.horizon], key=lambda h: float("inf") if h is None else h)
+    swept_methods = methods if cfg.eval.sweep_methods is None else list(cfg.eval.sweep_methods)
     for horizon in horizons:
         swept = OmegaConf.merge(cfg, {"memory": {"horizon": horizon}})
-        sweep["unlimited" if horizon is None else str(horizon)] = _evaluate(swept, backbone, methods, output_dir)
+        key = "unlimited" if horizon is None else str(horizon)
+        sweep[key] = _evaluate(swept, backbone, swept_methods, output_dir)
     if sweep:
         results["sweep"] = sweep
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
@@ -239,9 +241,9 @@ def play_episodes(
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
     """The standalone evaluation: ``evaluate_methods`` into ``<output_dir>/evaluate[_<split>]``, holding the run
     directory's lock as ``train`` does (it writes the run's evaluation cache)."""
-    from memctrl.config import validate_config
+    from memctrl.config import resolve_own_agent, validate_config
 
-    validate_config(cfg)
+    validate_config(resolve_own_agent(cfg))
     output_dir = Path(cfg.output_dir)
     split = cfg.eval.split
     with RunLock(output_dir):

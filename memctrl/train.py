@@ -56,7 +56,13 @@ from collectors.online import MemoryEnvFactory, make_online_collector, shutdown_
 from losses import MemoryBCELoss, MemoryReinforceLoss
 from memctrl.agent.pretrain import AGENT_DIR, is_finished, pretrain
 from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
-from memctrl.config import offline_heads, pipeline_stages, trains_own_agent, validate_config
+from memctrl.config import (
+    offline_heads,
+    pipeline_stages,
+    resolve_own_agent,
+    trains_own_agent,
+    validate_config,
+)
 from memctrl.errors import ConfigError, run_cli
 from memctrl.evaluate import evaluate_methods
 from memctrl.factories import (
@@ -135,7 +141,7 @@ def train(cfg: DictConfig, *, backbone: Any = None) -> dict[str, Any]:
         backbone: a frozen agent to use instead of building ``cfg.backbone`` (any ``Backbone``, e.g. your own;
             one process only: worker processes build theirs from the config).
     """
-    validate_config(cfg)
+    validate_config(resolve_own_agent(cfg))
     if backbone is not None and cfg.collector.num_workers > 1:
         raise ConfigError(
             "train(cfg, backbone=...) runs the given agent in this process only, and collector.num_workers > 1 "

@@ -10,6 +10,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from memctrl.backbones.hf import HFBackbone
+from memctrl.config import pipeline_stages, resolve_own_agent, trains_own_agent
 from memctrl.heads import MemoryHead
 from memctrl.train import train
 
@@ -19,6 +20,18 @@ ROOT = Path(__file__).resolve().parents[1]
 def agent_toy(out: Path, *overrides: str):
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
         return compose(config_name="agent_toy", overrides=[f"output_dir={out}", *overrides])
+
+
+def test_only_resolving_a_config_names_its_own_agent(tmp_path):
+    """Asking whether a run trains its own agent changes nothing; resolve_own_agent fills backbone.model with
+    <output_dir>/agent, and a model given on the command line is left as it is (no agent stage)."""
+    cfg = agent_toy(tmp_path)
+    assert trains_own_agent(cfg) and pipeline_stages(cfg)[0] == "agent"
+    assert cfg.backbone.model is None
+    assert resolve_own_agent(cfg).backbone.model == str(tmp_path / "agent") and trains_own_agent(cfg)
+    given = agent_toy(tmp_path, "backbone.model=/elsewhere/agent")
+    assert not trains_own_agent(given) and "agent" not in pipeline_stages(given)
+    assert resolve_own_agent(given).backbone.model == "/elsewhere/agent"
 
 
 @pytest.fixture(scope="module")

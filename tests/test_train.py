@@ -285,6 +285,26 @@ def test_python_m_memctrl_evaluate_reports_beside_the_run(toy_run):
     assert "on the val split" in (out / "evaluate_val" / "results.md").read_text()
 
 
+def test_the_horizon_sweep_evaluates_its_methods_at_every_horizon(toy_run):
+    """eval.horizons adds the training horizon's column; eval.sweep_methods narrows the sweep to its methods (a
+    random control with the head it copies), the main table keeps every method, and a control without its head
+    is refused at start-up."""
+    out, _ = toy_run
+    methods = "eval.methods=[none,complete,head_rl,random_rl]"
+    results = evaluate(toy(out, methods, "eval.horizons=[2]", "eval.sweep_methods=[complete,head_rl,random_rl]"))
+    assert set(results["methods"]) == {"none", "complete", "head_rl", "random_rl"}
+    assert list(results["sweep"]) == ["2", "8"]
+    for column in results["sweep"].values():
+        assert set(column) == {"complete", "head_rl", "random_rl"}
+    assert results["sweep"]["8"]["complete"] == results["methods"]["complete"]  # the training horizon is reused
+    assert results["sweep"]["2"]["complete"]["kept_fraction"] == 1.0
+    assert "| complete | " in (out / "evaluate" / "results.md").read_text().split("h=2")[1]
+    with pytest.raises(ConfigError, match="plays at 'head_rl''s keep rate"):
+        evaluate(toy(out, methods, "eval.horizons=[2]", "eval.sweep_methods=[random_rl]"))
+    with pytest.raises(ConfigError, match="which eval.methods does not evaluate"):
+        evaluate(toy(out, methods, "eval.horizons=[2]", "eval.sweep_methods=[rule]"))
+
+
 def test_parallel_expert_and_eval_workers_reproduce_one_process(toy_run, tmp_path):
     out, results = toy_run
     parallel = train(toy(tmp_path, "collector.num_workers=2"))
