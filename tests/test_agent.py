@@ -253,6 +253,41 @@ def test_training_prompts_are_the_ones_hfbackbone_sends(agent, toy_run):
     ) == ["turn right"]
 
 
+def test_training_losses_match_the_models_own_with_the_padding_mask(toy_run):
+    """data.losses leaves the padding mask out (right padding, causal mask): its answer loss and gradient equal the
+    model's own masked loss on rows whose contexts differ in length. The prompt loss reads the prompt's text
+    tokens only (no image slot, no pad, no answer token) and adds to the answer's at its weight."""
+    env, observation = episode()
+    demos = []
+    for keep in (0, 2, 4):
+        context, now = kept(env, observation, keep)
+        demos.append(
+            data.Demonstration(now, env.episode_language_instruction, context, env.language_skill_set, "turn left")
+        )
+    processor = AutoProcessor.from_pretrained(toy_run / AGENT_DIR)
+    batch = data.encode(processor, demos, toy_config())
+    assert not batch["attention_mask"].all(), "the rows should differ in length"
+    model = AutoModelForImageTextToText.from_pretrained(toy_run / AGENT_DIR)
+    model.config._attn_implementation = "sdpa"
+    results = []
+    for forward in (lambda: (model(**batch).loss,) * 2, lambda: data.losses(model, processor, batch, 0.0)):
+        model.zero_grad()
+        loss, answer = forward()
+        loss.backward()
+        results.append((loss.detach(), answer.detach(), model.get_input_embeddings().weight.grad.clone()))
+    for masked, unmasked in zip(results[0], results[1], strict=True):
+        torch.testing.assert_close(masked, unmasked)
+
+    targets = data.prompt_labels(processor, batch)
+    image = processor.tokenizer.convert_tokens_to_ids("<image>")
+    real = batch["attention_mask"].bool()
+    assert torch.equal(targets != data.IGNORE, real & (batch["labels"] == data.IGNORE) & (batch["input_ids"] != image))
+    assert (batch["input_ids"] == image).any() and (targets != data.IGNORE).sum() > (batch["labels"] != data.IGNORE).sum()
+    with torch.no_grad():
+        total, answer = data.losses(model, processor, batch, 0.5)
+    assert answer == results[1][1] and total > answer
+
+
 def test_without_description_the_agent_gets_only_the_image():
     env, observation = episode()
     args = (observation, env.episode_language_instruction, [], env.language_skill_set)

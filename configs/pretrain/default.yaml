@@ -8,6 +8,8 @@ min_lr: 1.0e-4                        # learning rate at the end of the cosine d
 warmup_steps: 100                     # steps of linear warm-up
 weight_decay: 0.01                    # AdamW's decoupled weight decay
 grad_clip: 1.0                        # max gradient norm
+prompt_loss_weight: 1.0               # weight of the prompt's own next-token loss beside the answer's (0 = behaviour
+                                      # cloning alone; chosen on val, docs/agent.md); the logged loss is the answer's
 time_limit_min: 18                    # min of training wall clock; it stops there, the lr decayed (0 = no limit)
 torch_threads: 1                      # intra-op threads; 1: on a shared CPU, 2 stalls in OpenMP barriers (3x slower, measured)
 steps_per_chunk: 25                   # batches drawn together (episodes -> demonstrations, grouped by length)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from memctrl.agent.teacher import MEMORY_POLICIES, Actor, Demonstration, demonstrations
-from memctrl.agent.tokenizer import ASSISTANT, END
+from memctrl.agent.tokenizer import ASSISTANT, END, IMAGE
 from memctrl.backbones import prompts
 from memctrl.backbones.hf import resize_image
 from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
@@ -87,6 +87,40 @@ def encode(processor: Any, batch: list[Demonstration], cfg: Any) -> dict[str, to
     answer = (positions[None] > start[:, None]) & inputs["attention_mask"].bool()
     inputs["labels"] = torch.where(answer, ids, torch.full_like(ids, IGNORE))
     return dict(inputs)
+
+
+def prompt_labels(processor: Any, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The prompt's own text tokens as next-token targets (``pretrain.prompt_loss_weight``): every real token
+    before the answer except the image placeholders, whose slots hold image features and not a word."""
+    image = processor.tokenizer.convert_tokens_to_ids(IMAGE)
+    ids = batch["input_ids"]
+    text = batch["attention_mask"].bool() & (batch["labels"] == IGNORE) & (ids != image)
+    return torch.where(text, ids, torch.full_like(ids, IGNORE))
+
+
+def losses(
+    model: Any, processor: Any, batch: dict[str, torch.Tensor], prompt_weight: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(training loss, answer loss)`` of a batch: the teacher's answer's mean token cross-entropy (behaviour
+    cloning), plus ``prompt_weight`` times the prompt's own next-token loss (0: behaviour cloning alone).
+
+    The forward leaves the padding mask out: the rows are right-padded, so under the causal mask no real token
+    attends to a pad and the positions are the same. The losses, which read real tokens only, are unchanged
+    (tested), and SDPA runs its causal kernel, which skips the masked half (a step 1.4x faster on the default
+    agent, measured in docs/agent.md).
+    """
+    inputs = {key: batch[key] for key in ("input_ids", "pixel_values")}
+    logits = model(**inputs).logits[:, :-1].float()  # (B, L - 1, V): position t predicts token t + 1
+
+    def next_token_loss(labels: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.cross_entropy(
+            logits.reshape(-1, logits.shape[-1]), labels[:, 1:].reshape(-1), ignore_index=IGNORE
+        )
+
+    answer = next_token_loss(batch["labels"])
+    if not prompt_weight:
+        return answer, answer
+    return answer + prompt_weight * next_token_loss(prompt_labels(processor, batch)), answer
 
 
 def corpus(cfg: Any, seed: int) -> list[str]:

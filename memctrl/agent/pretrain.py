@@ -123,13 +123,13 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         batch = data.encode(processor, chunk[step % cfg.steps_per_chunk], cfg)
         for group in optimizer.param_groups:
             group["lr"] = _learning_rate(cfg, step, (time.perf_counter() - start) / limit)
-        loss = model(**batch).loss
+        loss, answer_loss = data.losses(model, processor, batch, cfg.prompt_loss_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         optimizer.step()
         step += 1
-        losses.append(loss.item())
+        losses.append(answer_loss.item())
         bar.update(1)
         bar.set_postfix(loss=f"{sum(losses[-20:]) / len(losses[-20:]):.3f}")
         if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
