@@ -18,6 +18,8 @@ backbone:
   describe_observation: ${pretrain.describe_observation}
   image_size: ${pretrain.image_size}  # px
   max_new_tokens: ${pretrain.max_new_tokens}  # tokens
+  pooling: mean                       # μ reads the mean over the span: held out, the last token's state barely
+                                      # carries the labels on this agent (benchmarks/head_probe.py, docs/agent.md)
   prefix_cache: false                 # the compact prompt's constant lead is ~30 of ~360 tokens: reuse ran
                                       # 0.87-0.95x as fast on this agent (docs/performance.md)
 
@@ -35,7 +37,8 @@ online:
 
 eval:
   episodes: 20                        # eval episodes per subset
-  horizons: []                        # the horizon sweep, eval.horizons=[2,4,null], quadruples eval's cost
+  horizons: [2, 4, null]             # the horizon sweep (h = 8 is the main table's), over sweep_methods only
+  sweep_methods: [complete, rule, head_hindsight, head_rl]   # none keeps nothing at any horizon
   methods: [none, complete, head_paper, head_rl, random_paper, random_rl, novelty, head_hindsight,
             random_hindsight, rule, random1_paper, random1_hindsight, random1_rl]
                                       # the default's list without simple: this agent was never taught to answer
