@@ -38,7 +38,8 @@ online:
 eval:
   episodes: 20                        # eval episodes per subset
   horizons: [2, 4, null]             # the horizon sweep (h = 8 is the main table's), over sweep_methods only
-  sweep_methods: [complete, rule, head_hindsight, head_rl]   # none keeps nothing at any horizon
+  sweep_methods: [complete, rule, head_hindsight]   # none keeps nothing at any horizon; head_rl's columns cost
+                                      # 3.5 min, past the 45-min budget (docs/agent.md)
   methods: [none, complete, head_paper, head_rl, random_paper, random_rl, novelty, head_hindsight,
             random_hindsight, rule, random1_paper, random1_hindsight, random1_rl]
                                       # the default's list without simple: this agent was never taught to answer

@@ -2,7 +2,8 @@
 
 A batch row is the acting prompt exactly as ``HFBackbone`` sends it (``prompts.action_messages`` with the same
 ``style`` and ``describe_observation``, the processor's chat template, ``hf.resize_image``), followed by the
-teacher's answer in the compact format and the end-of-turn token. Only the answer's tokens carry a label.
+teacher's answer in the compact format and the end-of-turn token. The answer's tokens carry the behaviour-cloning
+label (``labels``); ``losses`` adds the prompt's own text tokens as next-token targets (``prompt_labels``).
 
 Demonstrations are drawn in chunks: chunk ``j`` is a fixed function of ``(seed, j)`` (episodes, memory policies,
 horizons), so a resumed run regenerates exactly the batches it would have seen.
@@ -106,8 +107,8 @@ def losses(
 
     The forward leaves the padding mask out: the rows are right-padded, so under the causal mask no real token
     attends to a pad and the positions are the same. The losses, which read real tokens only, are unchanged
-    (tested), and SDPA runs its causal kernel, which skips the masked half (a step 1.4x faster on the default
-    agent, measured in docs/agent.md).
+    (tested), and SDPA runs its causal kernel, which skips the masked half (a step 1.2-1.4x faster on the default
+    agent: benchmarks/agent_train_step.py).
     """
     inputs = {key: batch[key] for key in ("input_ids", "pixel_values")}
     logits = model(**inputs).logits[:, :-1].float()  # (B, L - 1, V): position t predicts token t + 1
