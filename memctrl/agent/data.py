@@ -107,7 +107,7 @@ def losses(
 
     The forward leaves the padding mask out: the rows are right-padded, so under the causal mask no real token
     attends to a pad and the positions are the same. The losses, which read real tokens only, are unchanged
-    (tested), and SDPA runs its causal kernel, which skips the masked half (a step 1.2-1.4x faster on the default
+    (tested), and SDPA runs its causal kernel, which skips the masked half (a step 1.1-1.2x faster on the default
     agent: benchmarks/agent_train_step.py).
     """
     inputs = {key: batch[key] for key in ("input_ids", "pixel_values")}
