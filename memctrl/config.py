@@ -50,7 +50,12 @@ def trains_own_agent(cfg: DictConfig) -> bool:
     """Whether the run trains BabyAI-EB's neural agent first: a ``pretrain:`` block, and ``backbone.model`` null
     or ``<output_dir>/agent`` (where the ``agent`` stage saves it); ``backbone.model=DIR`` runs an agent trained
     before instead."""
-    return "pretrain" in cfg and cfg.backbone.model in (None, str(Path(cfg.output_dir) / "agent"))
+    return "pretrain" in cfg and cfg.backbone.model in (None, _own_agent_dir(cfg))
+
+
+def _own_agent_dir(cfg: DictConfig) -> str:
+    """Where the ``agent`` stage saves the agent (``memctrl.agent.pretrain.AGENT_DIR`` under the output dir)."""
+    return str(Path(cfg.output_dir) / "agent")
 
 
 def resolve_own_agent(cfg: DictConfig) -> DictConfig:
@@ -58,7 +63,7 @@ def resolve_own_agent(cfg: DictConfig) -> DictConfig:
     ``agent`` stage trains into, so every later stage loads it like any checkpoint. ``train`` and ``evaluate``
     call it first; it changes nothing in any other config."""
     if trains_own_agent(cfg) and cfg.backbone.model is None:
-        cfg.backbone.model = str(Path(cfg.output_dir) / "agent")
+        cfg.backbone.model = _own_agent_dir(cfg)
     return cfg
 
 
