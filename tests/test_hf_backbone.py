@@ -450,7 +450,7 @@ def test_prompt_options_from_config_and_bad_values():
         False,
         "context",
     )
-    with pytest.raises(ValueError, match=r"prompt 'short' is not supported; valid: \('full', 'compact', 'eb_alfred', 'eb_habitat'\)"):
+    with pytest.raises(ValueError, match=r"prompt 'short' is not supported; valid: \('full', 'compact', 'lean', 'eb_alfred', 'eb_habitat'\)"):
         HFBackbone.from_config({**cfg, "prompt": "short"})
     with pytest.raises(
         ValueError, match=r"embedding_span 'memory' is not supported; valid: \('observation', 'context'\)"

@@ -19,7 +19,9 @@ val_every: 2000                       # steps between val runs (0 = only at the 
 val_episodes: 2                       # val episodes per subset (complete memory, h = 8); 0 = no validation
 
 # What the agent sees: HFBackbone's options it is trained for (backbone.prompt, ...), identical at test time.
-prompt: compact                       # full | compact (prompts.py)
+prompt: lean                          # full | compact | lean (prompts.py); lean: no role, action-list or reply line
+                                      # (with the phrase tokens, 2.2x the steps a minute and 2.8% -> 15.6% on val at
+                                      # equal time: docs/agent.md)
 describe_observation: true            # the current observation's text description in the prompt
 image_size: 56                        # px, = 7 view tiles x model.patch_size (one patch per tile)
 max_new_tokens: 16                    # tokens; the compact answer is about 11
@@ -40,7 +42,7 @@ model:
   vision_heads: 2                     # CLIP attention heads
   hidden_size: 64                     # Llama width (D, the embedding μ reads)
   layers: 2                           # Llama layers
-  heads: 4                            # Llama attention heads
-  kv_heads: 4                         # Llama key/value heads
+  heads: 2                            # Llama attention heads (2 of width 32: a step 1.22x faster than 4 of 16)
+  kv_heads: 2                         # Llama key/value heads
   intermediate_size: 256              # Llama MLP width
   max_positions: 4096                 # tokens; an unlimited-horizon prompt is at most about 1600

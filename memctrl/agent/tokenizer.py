@@ -49,12 +49,31 @@ SKILL_PHRASES = (
     "turn right",
 )
 FEEDBACK_PHRASES = ("Last action executed successfully.", "Last action is invalid.")
+HEADINGS = ("east", "south", "west", "north")  # BabyAIEBEnv's _HEADINGS
+ROOMS = tuple((i, j) for i in range(2) for j in range(2))  # BabyAI-EB's 2 x 2 room grid
+MAX_DISTANCE = 30  # steps; a 2 x 2 grid of 7-cell rooms is never farther
+
+
+def description_phrases() -> list[str]:
+    """The observation description's recurring units (``envs.babyai.env._describe``), one token each: where an
+    object is and how far (``"on your left, 3 steps away"``, ``", 3 steps away"`` after another room's name),
+    ``"on your left"``, a door's state, the room and heading (``"You are in room (1, 0), facing north."``),
+    ``"in room (1, 0)"``, the hands' state and ``"You see"``. The distance then sits in the same token as the
+    direction, right after the object's name: the fact a small agent otherwise misses (docs/agent.md)."""
+    where = ("ahead", "on your left", "on your right")
+    distances = [f"{w}, {d} steps away" for w in where for d in range(MAX_DISTANCE + 1)]
+    distances += [f", {d} steps away" for d in range(MAX_DISTANCE + 1)]
+    rooms = [f"You are in room {room}, facing {h}." for room in ROOMS for h in HEADINGS]
+    rooms += [f"in room {room}" for room in ROOMS]
+    states = ["(closed)", "(open)", "(locked)"]
+    return [*distances, *where[1:], *rooms, *states, "Your hands are empty.", "You are carrying the", "You see"]
 
 
 def phrases() -> list[str]:
     """The multi-word units that are one token each, longest first (so the longest match wins)."""
     names = [f"{color} {kind}" for color in COLORS for kind in TYPES]
-    return sorted([*names, *SKILL_PHRASES, *FEEDBACK_PHRASES, "executable_plan"], key=len, reverse=True)
+    units = [*names, *SKILL_PHRASES, *FEEDBACK_PHRASES, *description_phrases(), "executable_plan"]
+    return sorted(units, key=len, reverse=True)
 
 
 def _pipeline() -> Tokenizer:

@@ -108,7 +108,8 @@ class HFBackbone:
         context_images: also show the images of the last k kept observations; 0 shows none.
         image_size: observations' ``head_rgb`` (any size) are resized to ``image_size × image_size`` pixels before
             the processor sees them.
-        prompt: ``"full"`` (EmbodiedBench's prompt shape), ``"compact"`` (a short one, ``prompts.compact_messages``)
+        prompt: ``"full"`` (EmbodiedBench's prompt shape), ``"compact"`` (a short one, ``prompts.compact_messages``),
+            ``"lean"`` (compact less its constant lines: for agents trained on it, ``memctrl.agent``)
             or ``"eb_alfred"`` / ``"eb_habitat"`` (EmbodiedBench's own text for that simulator, with its in-context
             examples: ``eb_prompts.eb_action_messages``).
         describe_observation: put the current observation's text description in the prompt; ``False`` leaves
@@ -137,7 +138,7 @@ class HFBackbone:
         max_new_tokens: int = 512,
         context_images: int = 0,
         image_size: int = 448,
-        prompt: Literal["full", "compact"] = "full",
+        prompt: Literal["full", "compact", "lean"] = "full",
         describe_observation: bool = True,
         embedding_span: Literal["observation", "context"] = "observation",
         prefix_cache: bool = True,
@@ -158,8 +159,8 @@ class HFBackbone:
             raise ValueError(f"prompt={prompt!r} keeps EmbodiedBench's layout: it needs embedding_span='observation'")
         if embedding_span not in EMBEDDING_SPANS:
             raise ValueError(f"embedding_span {embedding_span!r} is not supported; valid: {EMBEDDING_SPANS}")
-        if prompt == "compact" and context_images:
-            raise ValueError("context_images needs prompt='full'; the compact prompt shows no context images")
+        if prompt in prompts.COMPACT_STYLES and context_images:
+            raise ValueError(f"context_images needs prompt='full'; the {prompt} prompt shows no context images")
         if image_size < 1:
             raise ValueError(f"image_size must be a positive number of pixels, got {image_size}")
         # transformers' attention functions, with attention.py's sdpa_unpadded among them

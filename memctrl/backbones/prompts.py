@@ -30,7 +30,9 @@ a role line, the instruction, the step number and the observation's description,
 a history (:func:`render_history`), the action names and a one-line answer format (``executable_plan: [<action
 name>]``, which ``decode_plan`` decodes by name). Its layout is the one the trained agent learnt (unchanged): the
 header and image first, the memory right after the image; its episode-constant lead is only the role line and the
-instruction (:func:`compact_lead`). The full prompt does that only with ``memory_first=True`` (``HFBackbone``'s
+instruction (:func:`compact_lead`). ``"lean"`` is the compact prompt less its three constant lines (the role line, the
+action names and the answer format): the format a model trained here learns (``memctrl.agent``), which it needs
+no telling; it halves a training row with the agent's phrase tokens (``notes``: docs/agent.md). The full prompt does that only with ``memory_first=True`` (``HFBackbone``'s
 ``embedding_span="context"``, whose embedding pools up to the end of the memory block, so it reads
 ``(O_c, I, c)`` and still nothing that follows). ``describe_observation=False`` leaves the current observation's
 description out of the header (the context's entries keep theirs: they are the memory's only record of what was
@@ -52,7 +54,8 @@ from memctrl.memory import MemoryEntry
 # A chat (list of messages with image placeholders) and its images, in placeholder order.
 ChatPrompt = tuple[list[dict[str, Any]], list[np.ndarray]]
 
-PROMPT_STYLES = ("full", "compact")
+PROMPT_STYLES = ("full", "compact", "lean")
+COMPACT_STYLES = ("compact", "lean")  # the short styles; lean = compact less its role, action-list and reply lines
 COMPACT_ROLE = "You are a robot in a house of rooms. Choose the next action for the instruction."
 COMPACT_ANSWER = "executable_plan: [{action}]"  # decode_plan reads the bracketed name
 HEADER_START = "\n\n## Current"  # the full-style header's opening, which ends the episode text
@@ -171,9 +174,11 @@ def render_context(context: Sequence[MemoryEntry]) -> str:
     return "\n".join(lines)
 
 
-def compact_lead(instruction: str) -> str:
-    """The compact prompt's opening, the same at every step of an episode: the role line and the instruction."""
-    return f"{COMPACT_ROLE}\nInstruction: {instruction.rstrip('.')}."
+def compact_lead(instruction: str, style: str = "compact") -> str:
+    """The short prompts' opening, the same at every step of an episode: the role line (compact only) and the
+    instruction."""
+    task = f"Instruction: {instruction.rstrip('.')}."
+    return task if style == "lean" else f"{COMPACT_ROLE}\n{task}"
 
 
 def observation_header(
@@ -187,8 +192,8 @@ def observation_header(
     """
     _check_style(style)
     description = observation.get("description") if describe_observation else None
-    if style == "compact":
-        text = compact_lead(instruction)
+    if style in COMPACT_STYLES:
+        text = compact_lead(instruction, style)
         if "env_step" in observation:
             text += f"\nStep {observation['env_step']}."
         if description:
@@ -216,7 +221,7 @@ def memory_block(context: Sequence[MemoryEntry], style: str = "full") -> str:
     the text after it starts with a word: byte-level BPE then splits the prompt at the memory's end the same way
     whatever follows, so a span ending there tokenizes alike in the acting and the embedding prompt."""
     _check_style(style)
-    if style == "compact":
+    if style in COMPACT_STYLES:
         return (
             "\nMemory (oldest first):\n" + render_history(context) if context else "\nMemory: empty."
         ) + "\n"
@@ -236,8 +241,10 @@ def compact_messages(
     action_names: Sequence[str],
     *,
     describe_observation: bool = True,
+    style: str = "compact",
 ) -> ChatPrompt:
-    """The compact acting prompt: ``[header, current image, memory, actions, answer format, restated task]``.
+    """The compact acting prompt: ``[header, current image, memory, actions, answer format, restated task]``;
+    ``style="lean"`` leaves out the role line, the actions and the answer format.
 
     The instruction and the current observation's description are restated last, right before the answer: the
     header must come first (the embedding span), but a small model trained from scratch finds what sits a fixed
@@ -246,18 +253,20 @@ def compact_messages(
     induction circuit). Measured on val: docs/agent.md.
     """
     description = observation.get("description") if describe_observation else None
-    tail = (
-        f"Actions: {', '.join(action_names)}.\n"
-        f"Reply with the next action in this format: {COMPACT_ANSWER.format(action='action name')}\n"
-    )
+    tail = ""
+    if style != "lean":
+        tail = (
+            f"Actions: {', '.join(action_names)}.\n"
+            f"Reply with the next action in this format: {COMPACT_ANSWER.format(action='action name')}\n"
+        )
     if description:
         tail += f"Now: {description}\n"
     tail += f"Instruction: {instruction.rstrip('.')}."
     content = [
-        {"type": "text", "text": observation_header(observation, instruction, style="compact",
+        {"type": "text", "text": observation_header(observation, instruction, style=style,
                                                      describe_observation=describe_observation)},
         {"type": "image"},
-        {"type": "text", "text": memory_block(context, "compact")},
+        {"type": "text", "text": memory_block(context, style)},
         {"type": "text", "text": tail},
     ]  # fmt: skip
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
@@ -309,7 +318,7 @@ def action_messages(
     Keyword Args:
         context_images: also show the images of the last ``k`` kept observations (EmbodiedBench's
             ``multistep``); 0 shows none. Full style only.
-        style: ``"full"`` (EmbodiedBench's shape) or ``"compact"`` (:func:`compact_messages`).
+        style: ``"full"`` (EmbodiedBench's shape), ``"compact"`` or ``"lean"`` (:func:`compact_messages`).
         describe_observation: put the current observation's description in the header.
         memory_first: full style: move the memory (:func:`memory_block`) to right after the current image, so a
             span ending there reads ``(O_c, I, c)``; the compact style always has it there.
@@ -322,14 +331,15 @@ def action_messages(
     if context_images < 0:
         raise ValueError(f"context_images must be >= 0, got {context_images}")
     _check_style(style)
-    if style == "compact":
+    if style in COMPACT_STYLES:
         if context_images:
             raise ValueError(
-                "context_images is a full-style option; the compact prompt shows no context images"
+                f"context_images is a full-style option; the {style} prompt shows no context images"
             )
         return compact_messages(
-            observation, instruction, context, action_names, describe_observation=describe_observation
-        )
+            observation, instruction, context, action_names, describe_observation=describe_observation,
+            style=style,
+        )  # fmt: skip
     instruction = instruction.rstrip(".")
     last = len(action_names) - 1
     body = ""  # what follows the current image (and the memory block, with memory_first)
@@ -421,8 +431,8 @@ def keep_messages(
     header = observation_header(
         observation, instruction, style=style, describe_observation=describe_observation
     )
-    if style == "compact":
-        body = memory_block(context, "compact") + (
+    if style in COMPACT_STYLES:
+        body = memory_block(context, style) + (
             "Only stored observations are shown to you later. Should the current observation be stored in "
             "memory? Answer yes or no."
         )
@@ -443,8 +453,8 @@ def keep_messages(
 def episode_lead(messages: list[dict[str, Any]], instruction: str, style: str) -> str:
     """The opening text of a prompt from this module or ``eb_prompts`` that stays the same through an episode
     (what ``HFBackbone`` caches): the first text item up to the header, or the compact :func:`compact_lead`."""
-    if style == "compact":
-        return compact_lead(instruction)
+    if style in COMPACT_STYLES:
+        return compact_lead(instruction, style)
     text = messages[0]["content"][0]["text"]
     return text[: text.rfind(HEADER_START)]
 
