@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -10,7 +9,8 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from memctrl.errors import ConfigError
 from memctrl.factories import BACKBONE_KINDS, ENV_KINDS, EXPERT_KINDS
 from memctrl.labels import LABEL_RULES
-from memctrl.methods import METHODS, ONLINE_ALGORITHMS, STAGES, check_methods, trained_by
+from memctrl.methods import METHODS, ONLINE_ALGORITHMS, check_methods
+from memctrl.stages import STAGES, offline_heads, pipeline_stages, stage_heads, trains_own_agent
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "")
 BRANCHES = ("snapshot", "replay")  # collectors.counterfactual.BRANCHES (not imported: it loads BabyAI-EB)
@@ -22,49 +22,13 @@ def _choice(value: Any, valid: tuple | list, name: str) -> None:
         raise ConfigError(f"{name}={value!r} is not valid; choose one of {list(valid)}")
 
 
-def offline_heads(cfg: DictConfig) -> list[str]:
-    """The heads the offline stage trains: one per label rule in ``expert.labels``."""
-    return [name for name in trained_by("offline") if METHODS[name].labels in cfg.expert.labels]
-
-
-def stage_heads(cfg: DictConfig, stage: str) -> list[str]:
-    """The heads ``stage`` trains under ``cfg``: the offline heads of ``expert.labels``, ``head_counterfactual``
-    when ``counterfactual.episodes_per_subset > 0``, and the online head of ``online.algorithm``."""
-    if stage == "offline":
-        return offline_heads(cfg)
-    if stage == "counterfactual":
-        return trained_by(stage) if cfg.counterfactual.episodes_per_subset > 0 else []
-    if stage == "online":
-        return [name for name in trained_by(stage) if METHODS[name].algorithm == cfg.online.algorithm]
-    return []
-
-
-def pipeline_stages(cfg: DictConfig) -> tuple[str, ...]:
-    """The stages of this run, in order: ``agent`` first when the config trains its own agent (a ``pretrain:``
-    block); ``counterfactual`` only when it is on (``counterfactual.episodes_per_subset > 0``)."""
-    stages = [s for s in STAGES if s != "counterfactual" or cfg.counterfactual.episodes_per_subset > 0]
-    return ("agent", *stages) if trains_own_agent(cfg) else tuple(stages)
-
-
-def trains_own_agent(cfg: DictConfig) -> bool:
-    """Whether the run trains BabyAI-EB's neural agent first: a ``pretrain:`` block, and ``backbone.model`` null
-    or ``<output_dir>/agent`` (where the ``agent`` stage saves it); ``backbone.model=DIR`` runs an agent trained
-    before instead."""
-    return "pretrain" in cfg and cfg.backbone.model in (None, _own_agent_dir(cfg))
-
-
-def _own_agent_dir(cfg: DictConfig) -> str:
-    """Where the ``agent`` stage saves the agent (``memctrl.agent.pretrain.AGENT_DIR`` under the output dir)."""
-    return str(Path(cfg.output_dir) / "agent")
-
-
-def resolve_own_agent(cfg: DictConfig) -> DictConfig:
-    """``cfg`` with an own-agent run's null ``backbone.model`` set to ``<output_dir>/agent``, the directory the
-    ``agent`` stage trains into, so every later stage loads it like any checkpoint. ``train`` and ``evaluate``
-    call it first; it changes nothing in any other config."""
-    if trains_own_agent(cfg) and cfg.backbone.model is None:
-        cfg.backbone.model = _own_agent_dir(cfg)
-    return cfg
+def restart_stages(cfg: DictConfig) -> list[str]:
+    """The stages ``restart_stage`` names: none, one (``restart_stage=online``) or several
+    (``'restart_stage=[expert,online]'``)."""
+    value = cfg.restart_stage
+    if value is None:
+        return []
+    return [value] if isinstance(value, str) else list(value)
 
 
 def validate_config(cfg: DictConfig) -> None:
@@ -74,7 +38,8 @@ def validate_config(cfg: DictConfig) -> None:
 
     stages = pipeline_stages(cfg)
     _choice(cfg.stage, ("all", *stages), "stage")
-    _choice(cfg.restart_stage, (None, *stages), "restart_stage")
+    for name in restart_stages(cfg):
+        _choice(name, stages, "restart_stage")
     _choice(cfg.env.kind, ENV_KINDS, "env.kind")
     _choice(cfg.backbone.kind, BACKBONE_KINDS, "backbone.kind")
     _choice(cfg.expert.kind, EXPERT_KINDS, "expert.kind")

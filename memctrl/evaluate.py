@@ -17,6 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -39,7 +41,7 @@ from memctrl.methods import METHODS, evaluation_order
 from memctrl.metrics import EpisodeRecord, paired_comparisons, summarize
 from memctrl.parallel import run_jobs
 from memctrl.report import write_results
-from memctrl.rundir import RunLock
+from memctrl.rundir import RunDir, RunLock, RunState, StaleStageError, differences
 
 log = logging.getLogger(__name__)
 # The config blocks whose values change what an evaluated gate scores.
@@ -52,10 +54,10 @@ def evaluate_methods(
 ) -> dict[str, Any]:
     """Evaluate ``cfg.eval.methods`` (and the horizon sweep ``cfg.eval.horizons``) and write ``results.json`` /
     ``results.md`` under ``report_dir`` (default: the output directory). Returns the results."""
-    output_dir = Path(cfg.output_dir)
+    run = RunDir(cfg.output_dir)
     backbone = backbone if backbone is not None else make_backbone(cfg.backbone)
     methods = list(cfg.eval.methods)
-    results: dict[str, Any] = {"methods": _evaluate(cfg, backbone, methods, output_dir)}
+    results: dict[str, Any] = {"methods": _evaluate(cfg, backbone, methods, run)}
     paired = paired_comparisons(results["methods"])  # each head against its rivals, episode by episode
     if paired:
         results["paired"] = paired
@@ -68,11 +70,15 @@ def evaluate_methods(
     for horizon in horizons:
         swept = OmegaConf.merge(cfg, {"memory": {"horizon": horizon}})
         key = "unlimited" if horizon is None else str(horizon)
-        sweep[key] = _evaluate(swept, backbone, swept_methods, output_dir)
+        sweep[key] = _evaluate(swept, backbone, swept_methods, run)
     if sweep:
         results["sweep"] = sweep
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
-    write_results(results, report_dir or output_dir, cfg.subsets)
+    # What produced the heads (each training stage's settings, from state.json) and these numbers.
+    results["trained_with"] = {name: record["config"] for name, record in RunState(run.root).stages.items()
+                               if name != "eval"}  # fmt: skip
+    results["provenance"] = provenance(cfg)
+    write_results(results, report_dir or run.root, cfg.subsets)
     for name, metrics in results["methods"].items():
         log_metrics(logger, {f"eval/{name}_success": metrics["success"]["avg"],
                              f"eval/{name}_kept_fraction": metrics["kept_fraction"]}, 0)  # fmt: skip
@@ -88,32 +94,41 @@ def cache_key(cfg: DictConfig, method: str, keep_rate: float | None) -> str:
     parts["workers"] = cfg.collector.num_workers  # the random controls' draws restart per worker job
     parts["method"] = {"name": method, "gate": spec.gate, "keep_rate": keep_rate}
     if spec.kind == "head":
-        head_dir = Path(cfg.output_dir) / "heads" / method
+        head_dir = RunDir(cfg.output_dir).head(method)
         parts["head"] = {name: file_digest(head_dir / name) for name in ("config.json", "model.safetensors")}
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], output_dir: Path) -> dict[str, dict]:
-    """Every method at ``cfg.memory.horizon``; each summary is cached as it finishes (resumable)."""
+def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], run: RunDir) -> dict[str, dict]:
+    """Every method at ``cfg.memory.horizon``; each summary is cached as it finishes (resumable).
+
+    A method evaluated again gets a new result directory whole: its EmbodiedBench-format episodes are written into
+    ``.<method>.partial`` and moved into place when the method finishes, so no episode file or summary of an earlier
+    evaluation survives beside the new ones."""
     tag = "unlimited" if cfg.memory.horizon is None else f"h{cfg.memory.horizon}"
     tag = tag if cfg.eval.split == "eval" else f"{cfg.eval.split}_{tag}"
     out: dict[str, dict] = {}
     for method in evaluation_order(methods):  # a random control copies its head's keep rate: heads go first
         keep_rate = control_keep_rate(method, out)
         key = cache_key(cfg, method, keep_rate)
-        path = output_dir / "eval" / tag / f"{method}.json"
+        path = run.eval_cache(tag) / f"{method}.json"
         cached = _read_cached(path)
         if cached is not None and cached.get("key") == key:
             out[method] = cached["summary"]
             continue
         if cached is not None:
             log.info("re-evaluating %s: %s was computed with other settings or another head", method, path)
+        staging, final = path.parent / f".{method}.partial", path.parent / method
+        shutil.rmtree(staging, ignore_errors=True)  # a killed evaluation's leftovers
         if cfg.collector.num_workers > 1:
-            jobs = [(method, keep_rate, [subset], path.parent / method) for subset in cfg.subsets]
+            jobs = [(method, keep_rate, [subset], staging) for subset in cfg.subsets]
         else:
-            jobs = [(method, keep_rate, list(cfg.subsets), path.parent / method)]
+            jobs = [(method, keep_rate, list(cfg.subsets), staging)]
         records = [r for part in run_jobs(cfg, evaluate_method, jobs, backbone) for r in part]
         out[method] = summarize(records, cfg.subsets)
+        path.unlink(missing_ok=True)  # never a summary beside the directory of another evaluation
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(staging, final)
         atomic_write_text(path, json.dumps({"key": key, "summary": out[method]}))
     return {m: out[m] for m in methods}
 
@@ -240,14 +255,67 @@ def play_episodes(
 
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
     """The standalone evaluation: ``evaluate_methods`` into ``<output_dir>/evaluate[_<split>]``, holding the run
-    directory's lock as ``train`` does (it writes the run's evaluation cache)."""
-    from memctrl.config import resolve_own_agent, validate_config
+    directory's lock as ``train`` does (it writes the run's evaluation cache).
+
+    It trains nothing, so it refuses an override of a setting that only training reads (``offline.lr``, ...): the
+    heads it evaluates were trained with the values ``state.json`` records, and ``results.json`` records those. It
+    checks the files of every finished stage first, as ``train`` does. Settings that change what is measured
+    (``eval.*``, ``memory.horizon``, the backbone, the env, the reward, the seed) may differ."""
+    from memctrl.config import validate_config
+    from memctrl.stages import STAGES, resolve_own_agent, stage_config
 
     validate_config(resolve_own_agent(cfg))
-    output_dir = Path(cfg.output_dir)
-    split = cfg.eval.split
-    with RunLock(output_dir):
-        return evaluate_methods(cfg, report_dir=output_dir / ("evaluate" if split == "eval" else f"evaluate_{split}"))
+    run = RunDir(cfg.output_dir)
+    with RunLock(run.root):
+        state = RunState(run.root)
+        for name in state.stages:
+            if name in STAGES and not STAGES[name].cached:
+                state.verify(name)
+                training_only = {key: value for key, value in stage_config(cfg, name).items()
+                                 if key.split(".")[0] not in CACHE_BLOCKS}  # fmt: skip
+                recorded = {key: value for key, value in state.stages[name]["config"].items()
+                            if key.split(".")[0] not in CACHE_BLOCKS}  # fmt: skip
+                changes = differences(recorded, training_only)
+                if changes:
+                    raise StaleStageError(
+                        f"memctrl.evaluate trains nothing, and the finished {name!r} stage in {run.root} trained with "
+                        f"other settings ({changes}). Nothing was changed. Drop those overrides to evaluate what was "
+                        f"trained, or retrain with python -m memctrl.train restart_stage={name} and the new settings"
+                    )
+        return evaluate_methods(cfg, report_dir=run.report(cfg.eval.split))
+
+
+def provenance(cfg: DictConfig) -> dict[str, Any]:
+    """What produced a result: the code's commit, the library versions, the CPU kernels torch picked, the thread
+    count and the seed. Float kernels differ across CPU capabilities, so a learned head is exact only on a machine
+    of the same capability (README, "What is exact")."""
+    import platform
+    import subprocess
+    from importlib.metadata import PackageNotFoundError, version
+
+    def package(name: str) -> str | None:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return None
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()  # fmt: skip
+        dirty = bool(subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                                    capture_output=True, text=True, timeout=10).stdout.strip())  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = None, None  # an installed copy, not a checkout
+    return {
+        "commit": commit,
+        "uncommitted_changes": dirty,
+        "versions": {name: package(name) for name in ("torch", "torchrl", "tensordict", "transformers", "memctrl")},
+        "python": platform.python_version(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch_threads": torch.get_num_threads(),
+        "seed": cfg.seed,
+    }
 
 
 @hydra.main(config_path="pkg://configs", config_name="default", version_base="1.3")

@@ -15,6 +15,7 @@ from omegaconf import DictConfig
 from memctrl.backbones.base import Backbone
 from memctrl.envs.memory_env import MemoryControlEnv
 from memctrl.errors import ConfigError, MissingDependencyError
+from memctrl.rundir import RunDir
 
 BACKBONE_KINDS = ("planner", "hf")
 ENV_KINDS = ("babyai_eb", "eb_alfred", "eb_habitat")
@@ -122,8 +123,10 @@ def make_memory_env(
     )
 
 
-def make_expert(cfg: DictConfig, output_dir: Path, *, seed: int) -> Any:
-    """The labelling expert of ``expert.kind``, failing at ``expert.p_random`` (seeded by ``seed``)."""
+def make_expert(cfg: DictConfig, run: RunDir, *, seed: int) -> Any:
+    """The labelling expert of ``expert.kind``, failing at ``expert.p_random`` (seeded by ``seed``); an API expert
+    caches its answers in ``expert.cache_dir`` or else the run's ``expert/cache``, and counts its HTTP requests
+    against one budget per run in ``expert/requests.json``."""
     from collectors.expert import FallibleExpert
 
     expert = cfg.expert
@@ -137,7 +140,7 @@ def make_expert(cfg: DictConfig, output_dir: Path, *, seed: int) -> Any:
         base = OpenAIExpert(
             base_url=expert.base_url,
             model=expert.model,
-            cache_dir=expert.cache_dir or output_dir / "expert" / "cache",
+            cache_dir=expert.cache_dir or run.expert_cache,
             api_key_env=expert.api_key_env,
             max_requests=expert.max_requests,
             timeout_s=expert.timeout_s,
@@ -155,8 +158,8 @@ def make_expert(cfg: DictConfig, output_dir: Path, *, seed: int) -> Any:
     return FallibleExpert(base, p_random=expert.p_random, seed=seed)
 
 
-def make_logger(cfg: DictConfig, output_dir: Path) -> Any:
-    """torchrl's logger for ``logger.backend`` under ``<output_dir>/logs``; ``None`` when the backend is ""."""
+def make_logger(cfg: DictConfig, logs: Path) -> Any:
+    """torchrl's logger for ``logger.backend`` in ``logs`` (the run's ``logs/``); ``None`` when the backend is ""."""
     if cfg.logger.backend == "":
         return None
     from torchrl.record.loggers import get_logger
@@ -164,9 +167,9 @@ def make_logger(cfg: DictConfig, output_dir: Path) -> Any:
     try:
         return get_logger(
             cfg.logger.backend,
-            logger_name=str(output_dir / "logs"),
+            logger_name=str(logs),
             experiment_name="memctrl",
-            wandb_kwargs={"project": cfg.logger.project, "save_dir": str(output_dir / "logs"), "offline": True},
+            wandb_kwargs={"project": cfg.logger.project, "save_dir": str(logs), "offline": True},
         )
     except ImportError as err:
         raise MissingDependencyError(
@@ -192,7 +195,7 @@ def make_method_gate(cfg: DictConfig, method: str, *, embedding_dim: int, keep_r
     spec = METHODS[method]
     if spec.kind == "head":
         try:
-            head = MemoryHead.from_pretrained(Path(cfg.output_dir) / "heads" / method)
+            head = MemoryHead.from_pretrained(RunDir(cfg.output_dir).head(method))
         except CheckpointError as err:
             raise CheckpointError(f"{err}. To train it again, rerun with restart_stage={spec.stage}") from err
         head.check_backbone(embedding_dim)

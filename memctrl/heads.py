@@ -8,8 +8,10 @@ online (``ExplorationType.RANDOM``, the collectors' default), its mode ``p >= 0.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors.torch import load_file, save
@@ -117,3 +119,32 @@ def make_memory_actor(head: MemoryHead, *, embedding_key: str = "embedding") -> 
         return_log_prob=True,
         spec=Binary(n=1, dtype=torch.float32),
     )
+
+
+def fit_bce(
+    loss_module: Any,
+    optimizer: torch.optim.Optimizer,
+    sample: Callable[[], Any],
+    *,
+    steps: range,
+    name: str,
+    progress: bool = False,
+    on_step: Callable[[int, Any], None] | None = None,
+    checkpoint: Path | None = None,
+) -> None:
+    """The one BCE fitting loop (offline heads, counterfactual heads): ``loss_module(sample())["loss_bce"]``
+    minimised by ``optimizer`` for each step in ``steps``, then ``on_step(step, out)``. A non-finite loss stops it
+    with ``FloatingPointError``, naming the last good ``checkpoint`` if there is one."""
+    from tqdm import tqdm
+
+    for step in tqdm(steps, desc=name, disable=not progress, leave=False):
+        out = loss_module(sample())
+        if not torch.isfinite(out["loss_bce"]):
+            kept = f"the last good checkpoint is {checkpoint}" if checkpoint and checkpoint.is_file() else (
+                "no checkpoint was written yet")  # fmt: skip
+            raise FloatingPointError(f"non-finite loss ({out['loss_bce'].item()}) in {name} at step {step}; {kept}")
+        optimizer.zero_grad()
+        out["loss_bce"].backward()
+        optimizer.step()
+        if on_step is not None:
+            on_step(step, out)

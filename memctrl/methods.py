@@ -21,7 +21,6 @@ from typing import Literal
 
 from memctrl.errors import ConfigError
 
-STAGES = ("expert", "offline", "counterfactual", "online", "eval")
 # online.algorithm: what trains the online stage's head.
 ONLINE_ALGORITHMS = ("reinforce", "counterfactual")
 

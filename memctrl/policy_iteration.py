@@ -31,7 +31,6 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from tqdm import tqdm
 
 from collectors.counterfactual import (
     CounterfactualCollector,
@@ -46,16 +45,15 @@ from losses import MemoryBCELoss
 from memctrl.checkpoint import atomic_write_text
 from memctrl.errors import ConfigError
 from memctrl.factories import log_metrics, make_embodied_env, needs_images
-from memctrl.heads import MemoryHead, make_memory_actor
+from memctrl.heads import MemoryHead, fit_bce, make_memory_actor
+from memctrl.rundir import RunDir
 
 LABEL_KEY = "label_counterfactual"
-DIRECTORY = "counterfactual"
-POLICY_ITERATION = "cpi"  # under DIRECTORY: the rounds after the first, which only the online stage runs
 
 
 def round_dir(output_dir: Path, r: int) -> Path:
-    """Round 0 (the counterfactual stage's, reused by policy iteration) or a later round of policy iteration."""
-    return output_dir / DIRECTORY / ("round_0" if r == 0 else f"{POLICY_ITERATION}/round_{r}")
+    """Round ``r``'s directory (``RunDir.counterfactual_round``)."""
+    return RunDir(output_dir).counterfactual_round(r)
 
 
 def run_policy_iteration(
@@ -91,7 +89,7 @@ def _rounds(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, round
     if rounds > 1:
         from memctrl.visualize import plot_rounds
 
-        directory = output_dir / DIRECTORY / POLICY_ITERATION
+        directory = RunDir(output_dir).policy_iteration
         atomic_write_text(directory / "rounds.json", json.dumps(history, indent=2))
         plot_rounds(history, directory / "rounds.png")
     # The agent's draws as built, so later stages meet the same random numbers. Only the planner has a seed of its
@@ -169,11 +167,8 @@ def fit_head(cfg: DictConfig, data: TensorDict, embedding_dim: int) -> MemoryHea
     head = MemoryHead(embedding_dim, hidden_dim=cfg.offline.hidden_dim)
     loss_module = MemoryBCELoss(make_memory_actor(head), class_weight="none", sample_weight=not by_priority)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.offline.lr)
-    for _ in tqdm(range(cfg.offline.steps), desc="counterfactual/fit", disable=not cfg.progress, leave=False):
-        out = loss_module(buffer.sample())
-        optimizer.zero_grad()
-        out["loss_bce"].backward()
-        optimizer.step()
+    fit_bce(loss_module, optimizer, buffer.sample, steps=range(cfg.offline.steps), name="counterfactual/fit",
+            progress=cfg.progress)  # fmt: skip
     return head
 
 

@@ -3,8 +3,11 @@
 - ``run.lock`` is held with ``fcntl.flock`` for as long as a process writes the directory. A second process stops
   at once, naming the holder's PID. The kernel drops the lock when its holder dies, even by SIGKILL, so a lock
   left by a killed run never blocks the next one.
-- Each finished stage records, in ``state.json``, the resolved config keys that affect it (:data:`STAGE_KEYS`) and
-  the content hashes of the artifacts it read. On a rerun a finished stage whose keys and inputs are unchanged is
+- Each finished stage records, in ``state.json``, the resolved config keys that affect it (its entry in
+  ``memctrl.stages.STAGES``), the content hashes of the artifacts it read, and the size and sha256 of every file
+  it wrote; any later run checks those files before it reads or deletes anything, and a damaged one stops it
+  with one line naming the file and the ``restart_stage`` that remakes it. An unfinished stage records the
+  settings it started with, and a resumed one is checked against them exactly as a finished one is. On a rerun a finished stage whose keys and inputs are unchanged is
   reused; a changed key stops the run at start-up, naming the keys and the choices (``restart_stage=<stage>`` or
   a new ``output_dir``); changed inputs (an earlier stage was redone) rerun exactly that stage, and the log says so.
 """
@@ -25,30 +28,99 @@ from memctrl.errors import MemCtrlError
 
 LOCK_FILE = "run.lock"
 STATE_FILE = "state.json"
-# The config keys each stage's artifacts depend on ("-key" leaves a key of a block out). eval has none: each
-# method's result is cached under its own key (memctrl.evaluate.cache_key). The online stage's keys are those of
-# its online.algorithm (ONLINE_KEYS).
-_COUNTERFACTUAL_KEYS = ("seed", "subsets", "backbone", "env", "-env.num_envs", "memory", "reward", "offline",
-                        "counterfactual")  # fmt: skip
-STAGE_KEYS: dict[str, tuple[str, ...]] = {
-    "agent": ("seed", "pretrain"),
-    "expert": ("seed", "subsets", "backbone", "env", "-env.num_envs", "expert", "memory.horizon",
-               "checkpoint.expert_chunk"),
-    "offline": ("seed", "offline", "expert.labels"),
-    # round 0 only: the random gate's episodes and the head fitted on them
-    "counterfactual": (*_COUNTERFACTUAL_KEYS, "-counterfactual.rounds", "-counterfactual.round_eval_episodes"),
-    "online": ("seed", "subsets", "backbone", "env", "memory", "reward", "online", "offline.hidden_dim",
-               "collector.num_workers", "collector.backend", "collector.sync"),
-    "eval": (),
-}  # fmt: skip
 # Keys added after runs were recorded, with the value that does what those runs did: a finished stage recorded
 # without one reads as having run with that value, so such a run directory is still reused.
 ADDED_KEYS: dict[str, Any] = {"online.algorithm": "reinforce"}
-ONLINE_KEYS: dict[str, tuple[str, ...]] = {
-    "reinforce": STAGE_KEYS["online"],
-    # counterfactual policy iteration: the counterfactual episodes and fits, for every round
-    "counterfactual": (*_COUNTERFACTUAL_KEYS, "online.algorithm", "online.init"),
-}
+
+
+class RunDir:
+    """Every path under a run's ``output_dir``: the one place that spells them.
+
+    Layout (README, "What a run writes"): ``config.yaml``, ``state.json``, ``run.lock``, ``agent/`` and
+    ``pretrain/`` (an own-agent run), ``expert/`` (``chunks/``, ``buffer/``, ``texts.jsonl``, ``stats.json``,
+    ``cache/``), ``checkpoints/<head>.pt``, ``heads/<head>/``, ``counterfactual/``, ``eval/<tag>/`` (each method's
+    cached summary and its EmbodiedBench-format episodes), ``results.{json,md}``, ``sweep.png``, ``logs/``,
+    ``plots/`` and ``evaluate[_<split>]/`` (``memctrl.evaluate``'s report).
+    """
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
+
+    def __truediv__(self, relative: str) -> Path:
+        return self.root / relative
+
+    def relative(self, path: Path) -> str:
+        return path.relative_to(self.root).as_posix()
+
+    @property
+    def config(self) -> Path:
+        return self.root / "config.yaml"
+
+    @property
+    def agent(self) -> Path:
+        return self.root / "agent"
+
+    @property
+    def pretrain(self) -> Path:
+        return self.root / "pretrain"
+
+    @property
+    def expert(self) -> Path:
+        return self.root / "expert"
+
+    @property
+    def expert_chunks(self) -> Path:
+        return self.expert / "chunks"
+
+    @property
+    def expert_cache(self) -> Path:
+        return self.expert / "cache"
+
+    @property
+    def expert_requests(self) -> Path:
+        """An API expert's HTTP requests so far: one budget per run, kept across resumes and restarts."""
+        return self.expert / "requests.json"
+
+    def expert_chunk(self, subset_index: int, chunk: int) -> Path:
+        return self.expert_chunks / f"{subset_index:02d}_{chunk:04d}.pt"
+
+    def head(self, name: str) -> Path:
+        return self.root / "heads" / name
+
+    def checkpoint(self, name: str) -> Path:
+        return self.root / "checkpoints" / f"{name}.pt"
+
+    @property
+    def counterfactual(self) -> Path:
+        return self.root / "counterfactual"
+
+    @property
+    def policy_iteration(self) -> Path:
+        """Counterfactual policy iteration's rounds after the first (the online stage's)."""
+        return self.counterfactual / "cpi"
+
+    def counterfactual_round(self, r: int) -> Path:
+        """Round 0 (the counterfactual stage's, reused by policy iteration) or a later round of policy iteration."""
+        return self.counterfactual / "round_0" if r == 0 else self.policy_iteration / f"round_{r}"
+
+    def eval_cache(self, tag: str) -> Path:
+        return self.root / "eval" / tag
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    @property
+    def plots(self) -> Path:
+        return self.root / "plots"
+
+    def report(self, split: str) -> Path:
+        """``memctrl.evaluate``'s report directory for ``split``."""
+        return self.root / ("evaluate" if split == "eval" else f"evaluate_{split}")
+
+    @property
+    def results(self) -> Path:
+        return self.root / "results.json"
 
 
 class RunLockedError(MemCtrlError, RuntimeError):
@@ -91,10 +163,10 @@ class RunLock:
         self.release()
 
 
-def stage_config(cfg: DictConfig, stage: str) -> dict[str, Any]:
-    """The resolved values of the keys ``stage`` depends on, flat (``"online.lr": 1e-4``)."""
+def config_values(cfg: DictConfig, keys: tuple[str, ...]) -> dict[str, Any]:
+    """The resolved values of ``keys`` in ``cfg``, flat (``"online.lr": 1e-4``); ``"-key"`` leaves a key of an
+    included block out."""
     flat = flatten(OmegaConf.to_container(cfg, resolve=True))
-    keys = ONLINE_KEYS[cfg.online.algorithm] if stage == "online" else STAGE_KEYS[stage]
     include = [k for k in keys if not k.startswith("-")]
     exclude = [k[1:] for k in keys if k.startswith("-")]
     return {key: value for key, value in flat.items()
@@ -114,17 +186,45 @@ def digest(path: Path) -> str | None:
     return h.hexdigest()
 
 
+def artifact_records(run: RunDir, paths: list[Path]) -> dict[str, dict[str, Any]]:
+    """``{relative path: {"size": bytes, "sha256": hex}}`` of every file at or under ``paths`` (absent ones skipped);
+    temporary files (``.*.tmp``) left out."""
+    files: list[Path] = []
+    for path in paths:
+        if path.is_file():
+            files.append(path)
+        elif path.is_dir():
+            files += sorted(p for p in path.rglob("*") if p.is_file() and not p.name.endswith(".tmp"))
+    return {run.relative(f): {"size": f.stat().st_size, "sha256": file_digest(f)} for f in files}
+
+
+def differences(recorded: dict[str, Any], now: dict[str, Any]) -> str:
+    """``"key: recorded -> now; ..."`` for every flat key whose value differs ("" when none does)."""
+    recorded = {**{k: v for k, v in ADDED_KEYS.items() if k in now}, **recorded}
+    differ = sorted(k for k in recorded.keys() | now.keys() if recorded.get(k) != now.get(k))
+    return "; ".join(f"{k}: {recorded.get(k)!r} -> {now.get(k)!r}" for k in differ)
+
+
+class ArtifactError(CheckpointError):
+    """A file a finished stage wrote is missing or differs from what the stage recorded."""
+
+
 class RunState:
-    """``<output_dir>/state.json``: which stages are finished, with each one's config and input hashes."""
+    """``<output_dir>/state.json``: which stages are finished, each with the config it ran with, the hashes of the
+    artifacts it read and the size and hash of every file it wrote; and the config each unfinished stage started
+    with, so that a resumed stage is checked as strictly as a finished one."""
 
     def __init__(self, output_dir: Path) -> None:
-        self.output_dir = output_dir
+        self.run = RunDir(output_dir)
+        self.output_dir = self.run.root
         self.path = output_dir / STATE_FILE
         self.stages: dict[str, dict[str, Any]] = {}
+        self.started: dict[str, dict[str, Any]] = {}
         if self.path.is_file():
             try:
-                self.stages = json.loads(self.path.read_text())["stages"]
-            except (json.JSONDecodeError, KeyError, TypeError) as err:
+                state = json.loads(self.path.read_text())
+                self.stages, self.started = state["stages"], dict(state.get("started") or {})
+            except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as err:
                 raise CheckpointError(
                     f"{self.path} is corrupt or from an older version ({type(err).__name__}: {err}). Nothing was "
                     f"changed. Delete it to redo every stage, or choose a new output_dir"
@@ -133,24 +233,46 @@ class RunState:
     def is_done(self, stage: str) -> bool:
         return stage in self.stages
 
-    def start(self, stage: str) -> None:
-        """Note that ``stage`` is running (what a watcher of the run reads)."""
+    def start(self, stage: str, config: dict[str, Any]) -> None:
+        """Note that ``stage`` is running, with ``config`` (its keys' values), unless it already started."""
+        self.started.setdefault(stage, config)
         self._write(running=stage)
 
-    def check_config(self, cfg: DictConfig, stages: list[str]) -> None:
-        """Stop (``StaleStageError``) if a finished stage among ``stages`` ran with other values of its keys."""
-        for stage in stages:
-            if stage not in self.stages:
+    def check_config(self, configs: dict[str, dict[str, Any]], *, restart: list[str] = ()) -> None:
+        """Stop (``StaleStageError``) if a stage in ``configs`` (name -> the values of its keys now) finished, or
+        started and did not finish, with other values; ``restart``: the stages the request restarts already (the
+        message names them with the stale one)."""
+        for stage, now in configs.items():
+            if stage in self.stages:
+                changes, what = differences(self.stages[stage]["config"], now), "finished"
+            elif stage in self.started:
+                changes, what = differences(self.started[stage], now), "unfinished"
+            else:
                 continue
-            now = stage_config(cfg, stage)
-            recorded = {**{k: v for k, v in ADDED_KEYS.items() if k in now}, **self.stages[stage]["config"]}
-            differ = sorted(k for k in recorded.keys() | now.keys() if recorded.get(k) != now.get(k))
-            if differ:
-                changes = "; ".join(f"{k}: {recorded.get(k)!r} -> {now.get(k)!r}" for k in differ)
+            if changes:
+                redo = "redo it" if what == "finished" else "start it afresh"
+                names = f"[{','.join([*restart, stage])}]" if restart else stage
                 raise StaleStageError(
-                    f"the finished {stage!r} stage in {self.output_dir} ran with other settings ({changes}). "
-                    f"Nothing was changed. To redo it with the new settings, rerun with restart_stage={stage}; "
+                    f"the {what} {stage!r} stage in {self.output_dir} ran with other settings ({changes}). "
+                    f"Nothing was changed. To {redo} with the new settings, rerun with restart_stage={names}; "
                     f"to keep it, drop those overrides; or choose a new output_dir"
+                )
+
+    def verify(self, stage: str) -> None:
+        """Stop (``ArtifactError``) if a file the finished ``stage`` recorded is missing or changed."""
+        for relative, record in self.stages.get(stage, {}).get("artifacts", {}).items():
+            path = self.run / relative
+            problem = None
+            if not path.is_file():
+                problem = "is missing"
+            elif (size := path.stat().st_size) != record["size"]:
+                problem = f"has {size} bytes, {record['size']} when the stage wrote it"
+            elif file_digest(path) != record["sha256"]:
+                problem = "has changed since the stage wrote it (its sha256 differs)"
+            if problem:
+                raise ArtifactError(
+                    f"{path}, written by the finished {stage!r} stage, {problem}. Nothing was changed. Rerun with "
+                    f"restart_stage={stage} to remake it, or choose a new output_dir"
                 )
 
     def inputs_changed(self, stage: str, inputs: dict[str, Path]) -> list[str]:
@@ -158,17 +280,22 @@ class RunState:
         recorded = self.stages[stage]["inputs"]
         return sorted(name for name, path in inputs.items() if recorded.get(name) != digest(path))
 
-    def mark_done(self, stage: str, cfg: DictConfig, inputs: dict[str, Path]) -> None:
-        self.stages[stage] = {"config": stage_config(cfg, stage),
-                              "inputs": {name: digest(path) for name, path in inputs.items()}}  # fmt: skip
+    def mark_done(
+        self, stage: str, config: dict[str, Any], inputs: dict[str, Path], artifacts: list[Path] = ()
+    ) -> None:
+        self.stages[stage] = {"config": config,
+                              "inputs": {name: digest(path) for name, path in inputs.items()},
+                              "artifacts": artifact_records(self.run, list(artifacts))}  # fmt: skip
+        self.started.pop(stage, None)
         self._write(running=None)
 
     def forget(self, stage: str) -> None:
         self.stages.pop(stage, None)
+        self.started.pop(stage, None)
         self._write()
 
     def _write(self, running: str | None = None) -> None:
-        state = {"stages": self.stages, "running": running}
+        state = {"stages": self.stages, "started": self.started, "running": running}
         atomic_write_text(self.path, json.dumps(state, indent=1, default=str))
 
 

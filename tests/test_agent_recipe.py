@@ -10,8 +10,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from memctrl.backbones.hf import HFBackbone
-from memctrl.config import pipeline_stages, resolve_own_agent, trains_own_agent
 from memctrl.heads import MemoryHead
+from memctrl.stages import pipeline_stages, resolve_own_agent, trains_own_agent
 from memctrl.train import train
 
 ROOT = Path(__file__).resolve().parents[1]

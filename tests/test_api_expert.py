@@ -379,6 +379,7 @@ def test_make_expert_builds_each_kind_from_its_config_group(server, tmp_path, mo
 
     import memctrl.factories
     from memctrl.factories import make_expert
+    from memctrl.rundir import RunDir
 
     def composed(*overrides):
         with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "configs"), version_base="1.3"):
@@ -386,10 +387,10 @@ def test_make_expert_builds_each_kind_from_its_config_group(server, tmp_path, mo
 
     monkeypatch.setenv("OPENAI_API_KEY", KEY)
     cfg = composed("expert=openai", f"expert.base_url={server.base_url}", "expert.max_requests=7", "expert.p_random=0.25")
-    expert = make_expert(cfg, tmp_path, seed=0)
+    expert = make_expert(cfg, RunDir(tmp_path), seed=0)
     assert isinstance(expert.expert, OpenAIExpert) and expert.p_random == 0.25
     assert expert.expert.client.max_requests == 7 and expert.expert.client.cache_dir == tmp_path / "expert" / "cache"
     monkeypatch.setattr(memctrl.factories, "make_backbone", lambda cfg: PlanBackbone(plan(cfg["model"])))
-    hf = make_expert(composed("expert=hf", "expert.backbone.model=find a Fridge"), tmp_path, seed=0).expert
+    hf = make_expert(composed("expert=hf", "expert.backbone.model=find a Fridge"), RunDir(tmp_path), seed=0).expert
     assert isinstance(hf, HFExpert) and hf.act(StubEnv()) == "find a Fridge"
-    assert isinstance(make_expert(composed(), tmp_path, seed=0).expert, OracleExpert)
+    assert isinstance(make_expert(composed(), RunDir(tmp_path), seed=0).expert, OracleExpert)

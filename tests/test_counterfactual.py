@@ -27,7 +27,8 @@ from memctrl.envs.babyai import BabyAIEBEnv
 from memctrl.envs.babyai.planner import PlannerBackbone
 from memctrl.errors import ConfigError
 from memctrl.heads import MemoryHead, make_memory_actor
-from memctrl.rundir import StaleStageError, stage_config
+from memctrl.rundir import StaleStageError
+from memctrl.stages import stage_config
 from memctrl.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -237,8 +238,9 @@ def test_a_run_recorded_before_online_algorithm_existed_is_still_reused(tmp_path
 
     cfg = compose_toy(tmp_path)
     state = RunState(tmp_path)
-    state.mark_done("online", cfg, {})
+    state.mark_done("online", stage_config(cfg, "online"), {})
     del state.stages["online"]["config"]["online.algorithm"]  # as recorded before the key was added
-    state.check_config(cfg, ["online"])  # reinforce: what such a run did
+    state.check_config({"online": stage_config(cfg, "online")})  # reinforce: what such a run did
+    pi = compose_toy(tmp_path, *PI[:2], "counterfactual.episodes_per_subset=1")
     with pytest.raises(StaleStageError, match="online.algorithm: 'reinforce' -> 'counterfactual'"):
-        state.check_config(compose_toy(tmp_path, *PI[:2], "counterfactual.episodes_per_subset=1"), ["online"])
+        state.check_config({"online": stage_config(pi, "online")})

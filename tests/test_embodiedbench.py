@@ -262,6 +262,7 @@ def test_result_files_and_summary_success_rate(eb, tmp_path):
 def test_recipe_env_and_expert_blocks_build(eb, recipe, monkeypatch, tmp_path):
     from memctrl.experts import OpenAIExpert
     from memctrl.factories import make_expert
+    from memctrl.rundir import RunDir
 
     with initialize_config_dir(config_dir=str(recipe.parents[1]), version_base=None):
         cfg = compose(config_name="default", overrides=[f"+recipes={recipe.stem}"])
@@ -272,7 +273,7 @@ def test_recipe_env_and_expert_blocks_build(eb, recipe, monkeypatch, tmp_path):
     )
     assert env.reset()["head_rgb"].shape == (cfg.env.resolution, cfg.env.resolution, 3)
     monkeypatch.setenv(cfg.expert.api_key_env, "sk-recipe-test")
-    assert isinstance(make_expert(cfg, tmp_path, seed=0).expert, OpenAIExpert)
+    assert isinstance(make_expert(cfg, RunDir(tmp_path), seed=0).expert, OpenAIExpert)
 
 
 def test_there_is_a_recipe_per_backbone_and_simulator():

@@ -15,7 +15,8 @@ from hydra import compose, initialize_config_dir
 
 from memctrl.checkpoint import CheckpointError
 from memctrl.evaluate import evaluate
-from memctrl.rundir import RunLock, RunLockedError, StaleStageError, stage_config
+from memctrl.rundir import RunLock, RunLockedError, StaleStageError
+from memctrl.stages import stage_config
 from memctrl.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,8 +104,11 @@ def test_a_truncated_head_file_names_the_file_and_the_stage_that_rebuilds_it(fin
     shutil.copytree(finished, run)
     weights = run / "heads" / "head_rl" / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:20])
-    with pytest.raises(CheckpointError, match=r"heads/head_rl is corrupt.*restart_stage=online"):
+    offline_head = run / "heads" / "head_paper" / "model.safetensors"
+    with pytest.raises(CheckpointError, match=r"heads/head_rl/model\.safetensors, written by the finished 'online' "
+                                              r"stage, has 20 bytes.*Nothing was changed.*restart_stage=online"):
         train(toy(run))
+    assert offline_head.is_file() and weights.stat().st_size == 20  # refused before anything was deleted
 
 
 def test_a_corrupt_expert_buffer_and_cached_result_name_their_file(finished, tmp_path):
@@ -116,7 +120,8 @@ def test_a_corrupt_expert_buffer_and_cached_result_name_their_file(finished, tmp
     with pytest.raises(CheckpointError, match=r"none\.json is corrupt.*restart_stage=eval"):
         train(toy(run))
     (run / "expert" / "buffer" / "meta.json").write_text("garbage")
-    with pytest.raises(CheckpointError, match=r"expert buffer .* is corrupt.*restart_stage=expert"):
+    with pytest.raises(CheckpointError, match=r"expert/buffer/meta\.json, written by the finished 'expert' stage, "
+                                              r"has \d+ bytes.*restart_stage=expert"):
         train(toy(run, "stage=offline", "restart_stage=offline"))
 
 
