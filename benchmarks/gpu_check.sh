@@ -2,7 +2,9 @@
 # HFBackbone throughput on one CUDA GPU: random Qwen2.5-VL- and Gemma-3-shaped models (about 0.25 B parameters,
 # bfloat16, real-sized 448 px images = 256 image tokens, 128-token answers) built locally, no downloads.
 # Prints the GPU, one table per model (agent steps/s at B = 1, 4, 8, batched vs one episode at a time), the
-# head's share of a step, and a summary table. About 3-4 minutes on an H100.
+# head's share of a step, and a summary table (about 3-4 minutes on an H100); then the cost of an evaluation,
+# EmbodiedBench's way against MemCtrl's (benchmarks/eval_cost.py, 8 EB-ALFRED-length episodes five ways, float32 so
+# that rounding does not flip a random model's greedy answers, which it checks; not yet timed on a GPU).
 #
 #   bash benchmarks/gpu_check.sh                  # uses .venv/bin/python
 #   PYTHON=python bash benchmarks/gpu_check.sh    # another interpreter
@@ -33,3 +35,8 @@ echo
 echo "== summary ($(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)) =="
 printf '%-11s %16s %19s %14s\n' model "B=8 steps/s" "batched_speedup_b8" "head share"
 printf '%s\n' "${summary[@]}"
+
+echo
+echo "== eval cost: EmbodiedBench's way against MemCtrl's (qwen2_5_vl, EB-ALFRED prompt) =="
+"$PYTHON" benchmarks/eval_cost.py --device cuda --dtype float32 --hidden-size 1536 --layers 12 --heads 12 \
+  --vision-hidden-size 512 --vision-layers 8 --image-side 448 --max-new-tokens 16 2>&1 | grep -v "^Loading weights"
