@@ -1,7 +1,7 @@
 """What memory costs in compute: prompt tokens per agent step and seconds per agent step, per method and horizon.
 
 Plays a finished run's methods (its heads, its config) on the first ``--episodes`` eval episodes of every subset
-through ``memctrl.evaluate.evaluate_gate``, at the evaluation batch size (``eval.num_envs``), with an HF backbone
+through ``memctrl.evaluation.evaluate_gate``, at the evaluation batch size (``eval.num_envs``), with an HF backbone
 (the run's ``backbone.model``, e.g. the trained BabyAI-EB agent). Every ``act_and_embed`` call is timed, and
 HFBackbone counts the prompt tokens it prefilled (``HFBackbone.prompt_tokens``). A step is one episode's agent call:
 ``s/step`` is a call's wall time divided by the episodes it served.
@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
-from memctrl.evaluate import control_keep_rate, evaluate_gate
+from memctrl.evaluation import control_keep_rate, evaluate_gate
 from memctrl.factories import make_backbone, make_method_gate
 from memctrl.methods import METHODS
 

@@ -67,9 +67,9 @@ collector:
                                       # nothing learns from it, and it costs ~1/4 of the pipeline's CPU time
 
 eval:
-  methods: [none, complete, simple, head_paper, head_rl, random_paper, random_rl, novelty, head_hindsight,
-            random_hindsight, rule, random1_paper, random1_hindsight, random1_rl]
-                                      # exactly what is evaluated (memctrl/methods.py lists every method)
+  methods: auto                       # auto: every method this run's stages make (the controls, the rule gates, each
+                                      # trained head and its random controls); a list is exactly what is evaluated
+                                      # (memctrl/methods.py lists every method)
   episodes: 50                        # eval episodes per subset
   split: eval                         # eval | val (BabyAI-EB's held-out split, for choosing settings)
   num_envs: 10                        # sub-episodes per batch

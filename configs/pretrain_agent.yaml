@@ -8,3 +8,7 @@ defaults:
 seed: 0
 output_dir: outputs/agent             # the agent goes to <output_dir>/agent/, checkpoints to <output_dir>/pretrain/
 progress: true                        # tqdm bar
+
+hydra:
+  run:
+    dir: ${output_dir}                # the resolved config lands in <output_dir>/.hydra/ (memctrl.agent.shipped reads it)

@@ -9,7 +9,7 @@ embeds them as a signed hashed bag of words.
 
 The example
 
-1. plays it on BabyAI-EB inside ``MemoryControlEnv`` (through ``memctrl.evaluate.evaluate_gate``, which accepts any
+1. plays it on BabyAI-EB inside ``MemoryControlEnv`` (through ``memctrl.evaluation.evaluate_gate``, which accepts any
    backbone) with no memory and with complete memory: BabyAI-EB only lets an agent navigate to what it sees now
    or holds in its context, so memory matters to it as it does to the planner stand-in;
 2. trains a memory head μ on it online for the toy config's ``online.iterations``: ``MemoryControlEnv`` +
@@ -40,7 +40,7 @@ from losses import MemoryReinforceLoss
 from memctrl.backbones.base import Backbone
 from memctrl.backbones.decoding import decode_plan
 from memctrl.envs.babyai import BabyAIEBEnv
-from memctrl.evaluate import evaluate_gate
+from memctrl.evaluation import evaluate_gate
 from memctrl.factories import make_memory_env
 from memctrl.gates import make_gate
 from memctrl.heads import MemoryHead, make_memory_actor

@@ -37,7 +37,7 @@ import torch
 
 from memctrl.backbones.base import Backbone
 from memctrl.envs.memory_env import MemoryControlEnv
-from memctrl.evaluate import play_episodes
+from memctrl.evaluation import play_episodes
 from memctrl.gates import make_gate
 from memctrl.memory import MemoryEntry
 

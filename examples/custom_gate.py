@@ -6,7 +6,7 @@ b, the keep bit, as a float ``(B, 1)``. ``memctrl.gates`` builds the paper's gat
 time-based rule a researcher might try as a cheap control between ``none`` and ``complete``.
 
 It is played on the eval episodes of every BabyAI-EB subset (the ``toy`` config's count) with the planner
-stand-in as the frozen agent, through ``memctrl.evaluate.evaluate_gate``, next to the ``none`` and ``complete``
+stand-in as the frozen agent, through ``memctrl.evaluation.evaluate_gate``, next to the ``none`` and ``complete``
 gates, and summarised with ``memctrl.metrics.summarize``.
 
 Run:
@@ -23,7 +23,7 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from memctrl.evaluate import evaluate_gate
+from memctrl.evaluation import evaluate_gate
 from memctrl.factories import make_backbone
 from memctrl.gates import make_gate
 from memctrl.metrics import EpisodeRecord, summarize

@@ -9,7 +9,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from memctrl.errors import ConfigError
 from memctrl.factories import BACKBONE_KINDS, ENV_KINDS, EXPERT_KINDS
 from memctrl.labels import LABEL_RULES
-from memctrl.methods import METHODS, ONLINE_ALGORITHMS, check_methods
+from memctrl.methods import METHODS, ONLINE_ALGORITHMS, available_methods, check_methods
 from memctrl.stages import STAGES, offline_heads, pipeline_stages, stage_heads, trains_own_agent
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "")
@@ -20,6 +20,23 @@ WEIGHTINGS = ("priority", "loss")
 def _choice(value: Any, valid: tuple | list, name: str) -> None:
     if value not in valid:
         raise ConfigError(f"{name}={value!r} is not valid; choose one of {list(valid)}")
+
+
+def eval_methods(cfg: DictConfig) -> list[str]:
+    """``eval.methods`` as a list: ``auto`` is every method this run's stages make (the controls, the rule gates
+    this env supports, each trained head and its random controls: ``methods.available_methods``); a written list is
+    taken as it is, strictly."""
+    if cfg.eval.methods != "auto":
+        return list(cfg.eval.methods)
+    trained = {name for stage in STAGES for name in stage_heads(cfg, stage)}
+    return available_methods(trained, babyai=cfg.env.kind == "babyai_eb")
+
+
+def resolve_methods(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with ``eval.methods: auto`` replaced by the list it stands for (``train`` and ``evaluate`` call it,
+    so ``config.yaml`` records what was evaluated)."""
+    cfg.eval.methods = eval_methods(cfg)
+    return cfg
 
 
 def restart_stages(cfg: DictConfig) -> list[str]:
@@ -68,11 +85,12 @@ def validate_config(cfg: DictConfig) -> None:
             f"env={cfg.env.kind} supplies neither: use expert.labels=[paper]"
         )
 
-    check_methods(list(cfg.eval.methods), babyai=babyai)
+    methods = eval_methods(cfg)
+    check_methods(methods, babyai=babyai)
     _choice(cfg.online.algorithm, ONLINE_ALGORITHMS, "online.algorithm")
     _validate_counterfactual(cfg, babyai)
     trained = {name for stage in STAGES for name in stage_heads(cfg, stage)}
-    for name in cfg.eval.methods:
+    for name in methods:
         method = METHODS[name]
         if method.kind != "head" or name in trained:
             continue
@@ -118,9 +136,9 @@ def validate_config(cfg: DictConfig) -> None:
     swept = cfg.eval.sweep_methods
     if swept is not None and cfg.eval.horizons:  # checked where a sweep runs
         for name in swept:
-            if name not in cfg.eval.methods:
+            if name not in methods:
                 raise ConfigError(f"eval.sweep_methods has {name!r}, which eval.methods does not evaluate; valid: "
-                                  f"a subset of eval.methods={list(cfg.eval.methods)}")  # fmt: skip
+                                  f"a subset of eval.methods={methods}")  # fmt: skip
             copies = METHODS[name].copies
             if copies is not None and copies not in swept:
                 raise ConfigError(f"eval.sweep_methods has {name!r}, which plays at {copies!r}'s keep rate: add "

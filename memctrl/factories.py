@@ -141,6 +141,8 @@ def make_expert(cfg: DictConfig, run: RunDir, *, seed: int) -> Any:
             base_url=expert.base_url,
             model=expert.model,
             cache_dir=expert.cache_dir or run.expert_cache,
+            budget_path=run.expert_requests,
+            max_response_bytes=expert.max_response_bytes,
             api_key_env=expert.api_key_env,
             max_requests=expert.max_requests,
             timeout_s=expert.timeout_s,

@@ -142,7 +142,7 @@ def fit_bce(
         if not torch.isfinite(out["loss_bce"]):
             kept = f"the last good checkpoint is {checkpoint}" if checkpoint and checkpoint.is_file() else (
                 "no checkpoint was written yet")  # fmt: skip
-            raise FloatingPointError(f"non-finite loss ({out['loss_bce'].item()}) in {name} at step {step}; {kept}")
+            raise FloatingPointError(f"non-finite loss ({out['loss_bce'].item()}) in stage {name} at step {step}; {kept}")
         optimizer.zero_grad()
         out["loss_bce"].backward()
         optimizer.step()

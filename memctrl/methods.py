@@ -50,25 +50,26 @@ class Method:
     babyai_only: bool = False
 
 
+# In the order results.md lists them; ``eval.methods: auto`` evaluates every method a run makes, in this order.
 METHODS: dict[str, Method] = {
     "none": Method("control", "none"),
     "complete": Method("control", "complete"),
     "simple": Method("rule", "simple", ask_agent_keep=True),
-    "novelty": Method("rule", "novelty"),
-    "rule": Method("rule", "rule", babyai_only=True),
     "head_paper": Method("head", "head", stage="offline", labels="paper"),
-    "head_hindsight": Method("head", "head", stage="offline", labels="hindsight"),
     "head_rl": Method("head", "head", stage="online", algorithm="reinforce"),
-    "head_counterfactual": Method("head", "head", stage="counterfactual", labels="counterfactual"),
-    "head_cpi": Method("head", "head", stage="online", labels="counterfactual", algorithm="counterfactual"),
     "random_paper": Method("control", "random", copies="head_paper"),
-    "random_hindsight": Method("control", "random", copies="head_hindsight"),
     "random_rl": Method("control", "random", copies="head_rl"),
+    "novelty": Method("rule", "novelty"),
+    "head_hindsight": Method("head", "head", stage="offline", labels="hindsight"),
+    "random_hindsight": Method("control", "random", copies="head_hindsight"),
+    "rule": Method("rule", "rule", babyai_only=True),
     "random1_paper": Method("control", "random_first", copies="head_paper"),
     "random1_hindsight": Method("control", "random_first", copies="head_hindsight"),
     "random1_rl": Method("control", "random_first", copies="head_rl"),
+    "head_counterfactual": Method("head", "head", stage="counterfactual", labels="counterfactual"),
     "random_counterfactual": Method("control", "random", copies="head_counterfactual"),
     "random1_counterfactual": Method("control", "random_first", copies="head_counterfactual"),
+    "head_cpi": Method("head", "head", stage="online", labels="counterfactual", algorithm="counterfactual"),
     "random_cpi": Method("control", "random", copies="head_cpi"),
     "random1_cpi": Method("control", "random_first", copies="head_cpi"),
 }
@@ -78,6 +79,17 @@ RIVALS = ("none", "complete", "novelty", "rule", "random", "random1")
 
 # Names used before the rename, read back from old runs' results.json by memctrl.compare.
 LEGACY_NAMES = {"head_offline": "head_paper", "random_offline": "random_paper"}
+
+
+def available_methods(trained: set[str], *, babyai: bool) -> list[str]:
+    """What ``eval.methods: auto`` evaluates: every method whose head (or copied head) is in ``trained`` and that the
+    env supports, in table order."""
+    out = []
+    for name, method in METHODS.items():
+        head = name if method.kind == "head" else method.copies
+        if (head is None or head in trained) and (babyai or not method.babyai_only):
+            out.append(name)
+    return out
 
 
 def trained_by(stage: str) -> list[str]:

@@ -174,7 +174,7 @@ def fit_head(cfg: DictConfig, data: TensorDict, embedding_dim: int) -> MemoryHea
 
 def evaluate_round(cfg: DictConfig, backbone: Any, head: MemoryHead) -> dict[str, float]:
     """The head's val success and keep rate (deterministic, ``round_eval_episodes`` per subset)."""
-    from memctrl.evaluate import evaluate_gate
+    from memctrl.evaluation import evaluate_gate
     from memctrl.gates import make_gate
 
     val = cfg.copy()

@@ -32,6 +32,7 @@ from collectors.online import MemoryEnvFactory, make_online_collector, shutdown_
 from losses import MemoryBCELoss, MemoryReinforceLoss
 from memctrl.agent.pretrain import pretrain
 from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
+from memctrl.evaluation import evaluate_methods
 from memctrl.factories import log_metrics, make_embodied_env, make_expert, make_memory_env, needs_images
 from memctrl.heads import MemoryHead, fit_bce, make_memory_actor
 from memctrl.methods import METHODS, trained_by
@@ -84,10 +85,15 @@ def trains_own_agent(cfg: DictConfig) -> bool:
 
 def resolve_own_agent(cfg: DictConfig) -> DictConfig:
     """``cfg`` with an own-agent run's null ``backbone.model`` set to ``<output_dir>/agent``, the directory the
-    ``agent`` stage trains into, so every later stage loads it like any checkpoint. ``train`` and ``evaluate``
-    call it first; it changes nothing in any other config."""
+    ``agent`` stage trains into, so every later stage loads it like any checkpoint, and ``backbone.model:
+    shipped`` set to the shipped agent's directory (``memctrl.agent.shipped``). ``train`` and ``evaluate`` call it
+    first; it changes nothing in any other config."""
     if trains_own_agent(cfg) and cfg.backbone.model is None:
         cfg.backbone.model = str(RunDir(cfg.output_dir).agent)
+    elif cfg.backbone.get("model") == "shipped":
+        from memctrl.agent.shipped import shipped_agent
+
+        cfg.backbone.model = str(shipped_agent())
     return cfg
 
 
@@ -319,8 +325,6 @@ def run_reinforce(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any) -> M
 
 # ----------------------------------------------------------------------------------------------------- eval
 def run_eval(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any) -> dict[str, Any]:
-    from memctrl.evaluate import evaluate_methods
-
     return evaluate_methods(cfg, backbone=backbone, logger=logger)
 
 
@@ -374,7 +378,7 @@ register(Stage(
     inputs=online_inputs, files=online_files,
 ))  # fmt: skip
 register(Stage(
-    # each method's result is cached under its own key (memctrl.evaluate.cache_key)
+    # each method's result is cached under its own key (memctrl.evaluation.cache_key)
     "eval", run_eval, keys=lambda cfg: (),
     files=lambda cfg, run: [run / "eval", run.results, run / "results.md", run / "sweep.png"], cached=True,
 ))  # fmt: skip

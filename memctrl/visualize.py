@@ -38,7 +38,7 @@ from omegaconf import DictConfig
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memctrl.errors import run_cli
-from memctrl.evaluate import control_keep_rate
+from memctrl.evaluation import control_keep_rate
 from memctrl.factories import make_backbone, make_memory_env, make_method_gate
 from memctrl.methods import METHODS
 from memctrl.report import plot_sweep

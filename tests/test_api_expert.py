@@ -7,6 +7,7 @@ import base64
 import io
 import json
 import logging
+import re
 import socket
 import sys
 import threading
@@ -26,6 +27,7 @@ from memctrl.experts import (
     HFExpert,
     OpenAIExpert,
     RequestBudgetExceeded,
+    api,
 )
 from memctrl.memory import MemoryEntry
 from tests import fake_embodiedbench
@@ -51,7 +53,8 @@ class ChatServer:
     """``POST /v1/chat/completions`` on 127.0.0.1, an OS-chosen port; answers ``script`` in order.
 
     Each scripted answer is ``(status, content, delay, headers)``: a 200 with a string content is a chat completion
-    of that text, a 200 with anything else is sent as the raw body, another status is an OpenAI-style error.
+    of that text, a 200 with bytes is sent as the body as it is, with anything else as a JSON body; another status is
+    an OpenAI-style error.
     """
 
     def __init__(self) -> None:
@@ -87,7 +90,7 @@ class ChatServer:
                     payload = content  # a raw body
                 else:
                     payload = {"error": {"message": content, "type": "error"}}
-                data = json.dumps(payload).encode()
+                data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
                 try:
                     self.send_response(status)
                     self.send_header("Content-Type", "application/json")
@@ -279,9 +282,77 @@ def test_errors_that_cannot_be_retried_raise_at_once_and_never_show_the_key(serv
         expert.act(StubEnv())
     assert KEY not in str(error.value) and len(server.requests) == 1
     assert error.value.__cause__ is None and error.value.__suppress_context__  # no client traceback chained
-    server.answer({"not": "chat completions"})
-    with pytest.raises(APIRequestError, match="chat-completions format"):
+
+
+def test_bodies_that_are_not_chat_completions_are_retried_then_named_in_one_line(
+    server, expert_factory, monkeypatch, caplog
+):
+    monkeypatch.setattr(api, "MALFORMED_RETRY_DELAY_S", 0.0)
+    server.answer(b'{"id": "c1", "choices": [{"message": {"content": "find a')  # truncated JSON
+    server.answer({"object": "chat.completion", "choices": []}).answer(plan("find a Fridge"))
+    expert = expert_factory(max_retries=2)
+    expert.reset(StubEnv())
+    with caplog.at_level(logging.WARNING, logger="memctrl.experts.api"):
+        assert expert.act(StubEnv()) == "find a Fridge"
+    assert expert.client.requests_made == 3 and len(server.requests) == 3
+    assert "HTTP 200 with a body that is not JSON" in caplog.text
+    assert "HTTP 200 with JSON without choices[0].message" in caplog.text
+    # Malformed in every try: one line naming the endpoint and what came back; nothing is cached.
+    server.answer(b"<html>502 Bad Gateway</html>").answer({"not": "chat completions"})
+    expert = expert_factory(max_retries=1, cache_dir=expert.client.cache_dir / "second")
+    expert.reset(StubEnv())
+    with pytest.raises(APIRequestError) as error:
         expert.act(StubEnv(1))
+    message = str(error.value)
+    assert "\n" not in message and error.value.__cause__ is None
+    assert re.search(
+        r"/v1/chat/completions \(model 'gpt-4o-test'\) did not answer in the chat-completions format in 2 "
+        r"requests, the last HTTP 200 with JSON without choices\[0\]\.message: \{\"not\": \"chat completions\"\}; "
+        r"check that base_url is the API root",
+        message,
+    )
+    assert not (expert.client.cache_dir / "second").exists()
+    # The budget caps these retries too, and says what the last answer was.
+    server.answer(b"not json")
+    expert = expert_factory(max_retries=3, max_requests=1, cache_dir=expert.client.cache_dir / "third")
+    expert.reset(StubEnv())
+    with pytest.raises(RequestBudgetExceeded, match=r"budget of 1 HTTP requests .*; last: .*HTTP 200 with a body "
+                       r"that is not JSON"):  # fmt: skip
+        expert.act(StubEnv(2))
+    assert len(server.requests) == 6
+
+
+def test_an_answer_over_max_response_bytes_is_refused_and_not_cached(server, expert_factory):
+    server.answer("x" * 5000)
+    expert = expert_factory(max_response_bytes=4000)
+    expert.reset(StubEnv())
+    with pytest.raises(APIRequestError, match=r"\(model 'gpt-4o-test'\) answered 5\d{3} bytes, over "
+                       r"expert\.max_response_bytes=4000; raise expert\.max_response_bytes") as error:  # fmt: skip
+        expert.act(StubEnv())
+    assert "\n" not in str(error.value)
+    assert len(server.requests) == 1 and not expert.client.cache_dir.exists()  # not retried, not cached
+    server.answer(plan("find a Apple"))
+    assert expert.act(StubEnv()) == "find a Apple" and len(list(expert.client.cache_dir.iterdir())) == 1
+    with pytest.raises(ValueError, match=r"expert\.max_response_bytes >= 1, got .* and 0"):
+        expert_factory(max_response_bytes=0)
+
+
+@pytest.mark.parametrize("damage", ['{"model": "gpt-4o-test", "cont', '{"model": "gpt-4o-test"}', "[1, 2]"])
+def test_a_corrupt_cache_entry_is_named_skipped_and_rewritten(server, expert_factory, caplog, damage):
+    server.answer(plan("find a Apple"))
+    first = expert_factory()
+    first.reset(StubEnv())
+    assert first.act(StubEnv()) == "find a Apple"
+    (entry,) = first.client.cache_dir.iterdir()
+    entry.write_text(damage)
+    server.answer(plan("find a Fridge"))
+    rerun = expert_factory()
+    rerun.reset(StubEnv())
+    with caplog.at_level(logging.WARNING, logger="memctrl.experts.api"):
+        assert rerun.act(StubEnv()) == "find a Fridge"
+    assert f"skipping the unreadable cached answer {entry}" in caplog.text
+    assert (rerun.client.requests_made, rerun.client.cache_hits) == (1, 0)
+    assert json.loads(entry.read_text()) == {"model": "gpt-4o-test", "content": plan("find a Fridge")}
 
 
 def test_the_key_never_appears_in_any_file_under_the_output_dir(server, expert_factory, tmp_path, caplog):
@@ -386,8 +457,11 @@ def test_make_expert_builds_each_kind_from_its_config_group(server, tmp_path, mo
             return compose(config_name="default", overrides=[f"output_dir={tmp_path}", *overrides])
 
     monkeypatch.setenv("OPENAI_API_KEY", KEY)
-    cfg = composed("expert=openai", f"expert.base_url={server.base_url}", "expert.max_requests=7", "expert.p_random=0.25")
+    cfg = composed("expert=openai", f"expert.base_url={server.base_url}", "expert.max_requests=7", "expert.p_random=0.25",
+                   "expert.max_response_bytes=5000")
     expert = make_expert(cfg, RunDir(tmp_path), seed=0)
+    assert expert.expert.client.budget.path == tmp_path / "expert" / "requests.json"
+    assert expert.expert.client.max_response_bytes == 5000
     assert isinstance(expert.expert, OpenAIExpert) and expert.p_random == 0.25
     assert expert.expert.client.max_requests == 7 and expert.expert.client.cache_dir == tmp_path / "expert" / "cache"
     monkeypatch.setattr(memctrl.factories, "make_backbone", lambda cfg: PlanBackbone(plan(cfg["model"])))

@@ -78,7 +78,8 @@ def test_the_planner_group_holds_exactly_the_keys_the_planner_reads():
         ("eval.episodes=51", "eval.episodes=51: each BabyAI-EB eval split holds 50 episodes; .*\\[1, 50\\]"),
         ("online.init=warm", "online.init='warm' is not valid; choose one of \\['scratch', 'head_paper', 'head_hindsight'\\]"),
         ("expert.labels=[paper] online.init=head_hindsight eval.methods=[none]", "online.init='head_hindsight' is not valid"),
-        ("expert.labels=[paper]", "'head_hindsight', trained on hindsight labels, which expert.labels=\\['paper'\\] does not"),
+        ("expert.labels=[paper] online.init=head_paper eval.methods=[none,head_hindsight]",
+         "'head_hindsight', trained on hindsight labels, which expert.labels=\\['paper'\\] does not"),  # a written list is strict
         ("online.group_size=3 env.num_envs=8", "online.group_size=3 must be a positive int dividing env.num_envs=8"),
         ("online.group_size=4 env.num_envs=8", "gives 2 groups of envs, fewer than the 5 subsets"),
         ("online.baseline=loo online.group_size=1", "set online.group_size >= 2"),
@@ -94,3 +95,18 @@ def test_the_planner_group_holds_exactly_the_keys_the_planner_reads():
 def test_bad_values_fail_naming_the_valid_choices(override, message):
     with pytest.raises(ConfigError, match=message):
         validate_config(_compose("default", override.split()))
+
+
+def test_eval_methods_auto_follows_the_labels_and_the_stages():
+    from memctrl.config import eval_methods
+
+    default = eval_methods(_compose("default", []))
+    assert default == ["none", "complete", "simple", "head_paper", "head_rl", "random_paper", "random_rl", "novelty",
+                       "head_hindsight", "random_hindsight", "rule", "random1_paper", "random1_hindsight", "random1_rl"]
+    hindsight = eval_methods(_compose("toy", ["expert.labels=[hindsight]"]))
+    assert "head_hindsight" in hindsight and not {"head_paper", "random_paper", "random1_paper"} & set(hindsight)
+    counterfactual = eval_methods(_compose("default", ["counterfactual.episodes_per_subset=2"]))
+    assert {"head_counterfactual", "random1_counterfactual"} <= set(counterfactual)
+    eb = eval_methods(_compose("default", ["env=eb_alfred", "backbone=hf", "backbone.model=DIR", "expert=openai",
+                                           "expert.labels=[paper]", "online.init=head_paper"]))  # fmt: skip
+    assert "rule" not in eb and "head_hindsight" not in eb

@@ -1,4 +1,5 @@
-"""SIGKILL a training subprocess at random points of every stage, resume it, and check nothing was lost."""
+"""SIGKILL a training subprocess at random points of every stage, resume it, and check nothing was lost and that
+the resumed run is the uninterrupted one: the same heads, byte for byte, and the same results."""
 
 from __future__ import annotations
 
@@ -57,6 +58,13 @@ def test_sigkill_in_every_stage_then_resume_completes_and_loses_nothing(tmp_path
 
     results = json.loads((out / "results.json").read_text())
     assert set(results["methods"]) == {"none", "complete", "head_paper", "head_rl", "random_rl"}
+    whole = tmp_path / "uninterrupted"
+    uninterrupted = subprocess.run(_command(whole), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert uninterrupted.returncode == 0, uninterrupted.stderr[-3000:]
+    for head in ("head_paper", "head_rl"):
+        weights = Path("heads") / head / "model.safetensors"
+        assert (out / weights).read_bytes() == (whole / weights).read_bytes(), f"{head} differs after the kills"
+    assert results["methods"] == json.loads((whole / "results.json").read_text())["methods"]
     # Every expert episode collected is in the buffer exactly once, each with its steps 0..n-1 once.
     rows = [json.loads(line) for line in (out / "expert" / "texts.jsonl").read_text().splitlines()]
     buffer = ExpertBuffer.load(out / "expert")

@@ -65,7 +65,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_no_import_cycle_anywhere():
     graph = import_graph()
-    assert "memctrl.train" in graph and "memctrl.evaluate" in graph["memctrl.train"]
+    assert "memctrl.train" in graph and "memctrl.stages" in graph["memctrl.train"]
     assert _cycle(graph) is None, " -> ".join(_cycle(graph))
 
 
@@ -75,7 +75,9 @@ def test_the_layers_import_downwards_only():
         if module.startswith("memctrl.backbones"):  # the agent protocol and hf never import an env
             assert not any(e.startswith("memctrl.envs") for e in edges), (module, edges)
         if module.startswith(("memctrl.backbones", "memctrl.envs", "memctrl.experts", "collectors", "losses")):
-            assert not edges & {"memctrl.train", "memctrl.evaluate", "memctrl.config"}, (module, edges)
+            assert not edges & {"memctrl.train", "memctrl.evaluate", "memctrl.config", "memctrl.stages"}, (module, edges)
+    # The evaluation library sits under the stages that run it; only the command lines sit above the stage table.
+    assert not graph["memctrl.evaluation"] & {"memctrl.train", "memctrl.evaluate", "memctrl.config", "memctrl.stages"}
     assert "memctrl.train" not in graph["memctrl.evaluate"]
 
 

@@ -107,10 +107,13 @@ def test_a_cached_evaluation_is_reused_only_under_its_own_key(toy_run, tmp_path)
     changed = evaluate(toy(run, "eval.methods=[complete]", "backbone.p_distract=0"))
     assert changed["methods"]["complete"]["success"]["avg"] != results["methods"]["complete"]["success"]["avg"]
     assert json.loads(cached.read_text())["key"] != entry["key"]
-    # A retrained head is a new head file: its cached result and its random control's are not reused.
+    # A head changed by hand is refused (its recorded hash); a retrained head is a new head file: its cached result
+    # and its random control's are not reused.
     head = run / "heads" / "head_rl"
     MemoryHead(336, hidden_dim=32).save_pretrained(head)
-    retrained = evaluate(toy(run, "eval.methods=[head_rl,random_rl]"))
+    with pytest.raises(CheckpointError, match=r"heads/head_rl/model\.safetensors, written by the finished 'online'"):
+        evaluate(toy(run, "eval.methods=[head_rl,random_rl]"))
+    retrained = train(toy(run, "eval.methods=[head_rl,random_rl]", "restart_stage=online", "online.init=scratch"))
     assert retrained["methods"]["head_rl"]["kept_fraction"] != results["methods"]["head_rl"]["kept_fraction"]
 
 
@@ -201,16 +204,17 @@ def test_python_m_memctrl_train_runs_as_a_subprocess(tmp_path):
     assert "Initialized LazyMemmapStorage" not in proc.stdout + proc.stderr  # torchrl's INFO lines are quiet
 
 
-def test_hindsight_labels_alone_train_and_evaluate_their_head(tmp_path):
-    results = train(toy(tmp_path, "expert.labels=[hindsight]", "online.init=head_hindsight",
-                        "eval.methods=[none,complete,head_hindsight,random_hindsight,head_rl]"))  # fmt: skip
-    assert set(results["methods"]) == {"none", "complete", "head_hindsight", "random_hindsight", "head_rl"}
+def test_hindsight_labels_alone_need_no_other_override(tmp_path):
+    """``--config-name toy 'expert.labels=[hindsight]'``: eval.methods (auto) follows the labels."""
+    results = train(toy(tmp_path, "expert.labels=[hindsight]"))
+    assert {"head_hindsight", "random_hindsight", "random1_hindsight", "head_rl", "rule"} <= set(results["methods"])
+    assert not {"head_paper", "random_paper", "random1_paper"} & set(results["methods"])
     assert sorted(p.name for p in (tmp_path / "heads").iterdir()) == ["head_hindsight", "head_rl"]
 
 
 def test_a_head_that_expert_labels_do_not_train_fails_at_start_up(tmp_path):
     with pytest.raises(ConfigError, match=r"'head_paper'.*expert.labels=\['hindsight'\] does not train"):
-        train(toy(tmp_path / "run", "expert.labels=[hindsight]", "online.init=head_hindsight"))
+        train(toy(tmp_path / "run", "expert.labels=[hindsight]", "eval.methods=[none,head_paper]"))
     assert not (tmp_path / "run").exists()
 
 

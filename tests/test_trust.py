@@ -219,3 +219,45 @@ def test_a_resumed_online_stage_makes_the_head_an_uninterrupted_run_makes(finish
     assert json.loads((resumed / "results.json").read_text())["methods"] == json.loads(
         (whole / "results.json").read_text()
     )["methods"]
+
+
+def test_ctrl_c_prints_one_line_saying_the_run_resumes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "memctrl.train", "--config-name", "toy", f"output_dir={out}", "logger.backend="]
+    proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while not (out / "expert" / "chunks").is_dir() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 2, stderr[-2000:]
+    assert "Traceback" not in stderr
+    assert stderr.strip().splitlines()[-1] == (
+        f"interrupted: every finished step is saved; rerun the same command to resume the run in {out}"
+    )
+    rerun = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert (out / "results.json").is_file()
+
+
+def test_a_full_disk_prints_one_line_naming_the_file(tmp_path, monkeypatch, capsys):
+    import errno
+
+    import memctrl.checkpoint
+    from memctrl.errors import run_cli
+
+    def full(path, data):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(memctrl.checkpoint, "atomic_write_bytes", full)
+    with pytest.raises(SystemExit) as exit_info:
+        run_cli(train, toy(tmp_path))
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip()
+    assert "\n" not in line and line.startswith("error: no space left on the device while writing ")
+    assert line.endswith(f"free some space, then rerun the same command to resume the run in {tmp_path}")

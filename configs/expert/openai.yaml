@@ -7,9 +7,11 @@ labels: [paper]                       # label rules; hindsight needs BabyAI-EB's
 base_url: https://api.openai.com/v1
 model: gpt-4o-2024-08-06              # pinned
 api_key_env: OPENAI_API_KEY           # name of the environment variable holding the key (never the key)
-max_requests: 3000                    # requests per run, retries included
+max_requests: 3000                    # HTTP requests per run, retries included (all chunks, workers and
+                                      #   resumes: one count in <output_dir>/expert/requests.json)
 timeout_s: 120                        # s per request
-max_retries: 5                        # the client's retries after 429 / 5xx / timeout
+max_retries: 5                        # retries after a 429 / 5xx / timeout / non-chat-completion body
 temperature: 0.0
 max_tokens: 2048                      # tokens per answer
+max_response_bytes: 1000000           # bytes per answer body; a larger one is refused (2048 tokens ~ 10 kB)
 cache_dir: null                       # null = <output_dir>/expert/cache; reruns of cached calls cost nothing

@@ -16,23 +16,31 @@ What a run costs and what it leaves behind:
 * **Key.** Read from the environment variable named by ``api_key_env`` and given only to the ``openai`` client;
   it is not stored in the cache, logged, or put in error messages (server error texts are redacted).
 * **Cache.** Every answer is stored under ``cache_dir`` as ``<sha256>.json`` = ``{"model", "content"}``, keyed by
-  the model, the messages and the generation settings, so a rerun of the same episodes sends no request.
+  the model, the messages and the generation settings, so a rerun of the same episodes sends no request. An entry
+  that cannot be read is named in a warning and asked for again, then rewritten.
 * **Retries.** The ``openai`` client retries 429, 408, 409, 5xx, timeouts and dropped connections up to
-  ``max_retries`` times with its own exponential backoff, or the server's ``Retry-After``; what still fails, and
-  every other error, raises ``APIRequestError``. Each request has ``timeout_s``.
-* **Budget.** At most ``max_requests`` HTTP requests per expert (retries included; cache hits are free); one more
-  raises ``RequestBudgetExceeded``.
+  ``max_retries`` times with its own exponential backoff, or the server's ``Retry-After``; a 200 whose body is not a
+  chat completion (not JSON, or no ``choices[0].message``) is retried here within the same ``max_retries``. What
+  still fails, and every other error, raises ``APIRequestError``. Each request has ``timeout_s``.
+* **Size.** An answer body over ``max_response_bytes`` is refused with ``APIRequestError`` and not cached.
+* **Budget.** At most ``max_requests`` HTTP requests (retries included; cache hits are free); one more raises
+  ``RequestBudgetExceeded``. With ``budget_path`` (``make_expert`` gives ``<output_dir>/expert/requests.json``) the
+  count is the whole run's: kept in that file under a lock, shared by the experts of every chunk and worker process,
+  and continued by a resumed run. Without it, each expert object counts its own.
 """
 
 from __future__ import annotations
 
 import base64
+import fcntl
 import hashlib
 import io
 import json
 import logging
 import os
-from collections.abc import Sequence
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
 
@@ -92,11 +100,12 @@ RESPONSE_FORMAT = {
 
 
 class RequestBudgetExceeded(MemCtrlError, RuntimeError):
-    """The expert used up its ``max_requests`` HTTP requests."""
+    """The expert, or with a ``budget_path`` the whole run, used up its ``max_requests`` HTTP requests."""
 
 
 class APIRequestError(MemCtrlError, RuntimeError):
-    """The endpoint refused a request, kept failing after every retry, or did not speak chat-completions."""
+    """The endpoint refused a request, kept failing after every retry, did not speak chat-completions, or
+    answered more than ``max_response_bytes``."""
 
 
 # What to check after an HTTP error the client did not, or no longer, retry; `{key}` is api_key_env.
@@ -112,6 +121,11 @@ STATUS_HINTS = {
 # Statuses the openai client retries besides 5xx (its `_should_retry`): failing on one after the budget cut the
 # retries short is the budget's doing, not the server's.
 RETRIED_STATUSES = (408, 409, 429)
+
+
+# The first wait before retrying a 200 that was not a chat completion, doubled for each next retry up to 8 s: the
+# openai client's own schedule (INITIAL_RETRY_DELAY, MAX_RETRY_DELAY) for the errors it retries.
+MALFORMED_RETRY_DELAY_S = 0.5
 
 
 def image_data_url(rgb: np.ndarray) -> str:
@@ -136,18 +150,110 @@ def openai_messages(messages: list[dict[str, Any]], images: Sequence[np.ndarray]
     return out
 
 
+def chat_content(data: bytes) -> str:
+    """The assistant's text in a chat-completions body (``""`` for null content, a refusal).
+
+    Raises ``ValueError`` saying what the body is instead: not JSON, or JSON without ``choices[0].message``.
+    """
+    try:
+        completion = json.loads(data)
+    except ValueError as err:  # JSONDecodeError and UnicodeDecodeError
+        raise ValueError(f"a body that is not JSON ({err}): {data[:200]!r}") from None
+    try:
+        message = completion["choices"][0]["message"]
+        content = message.get("content")
+    except (KeyError, IndexError, TypeError, AttributeError):
+        raise ValueError(f"JSON without choices[0].message: {json.dumps(completion)[:200]}") from None
+    if content is not None and not isinstance(content, str):
+        raise ValueError(
+            f"choices[0].message.content that is a {type(content).__name__}, not a string or null"
+        )
+    return content or ""
+
+
+class RequestBudget:
+    """At most ``max_requests`` HTTP requests: this object's, or with ``path`` the whole run's.
+
+    With a ``path`` the count is kept in that JSON file, ``{"requests_made": n, "max_requests": m}``, read and
+    rewritten (written aside, then renamed) under an ``fcntl`` lock on ``<path>.lock`` for every request, so that
+    the experts of every chunk and worker process of a run, and the run after a resume, spend one budget. The limit
+    is always this object's ``max_requests``: a resumed run may raise it.
+    """
+
+    def __init__(self, max_requests: int, path: str | Path | None = None) -> None:
+        self.max_requests = max_requests
+        self.path = None if path is None else Path(path)
+        self._made = 0  # the count when there is no file
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.used()  # a damaged count fails here, before any request
+
+    def used(self) -> int:
+        """The requests sent so far."""
+        return self._made if self.path is None else self._read()
+
+    def take(self) -> bool:
+        """Counts one more request, or returns ``False`` (counting nothing) when none is left."""
+        if self.path is None:
+            if self._made >= self.max_requests:
+                return False
+            self._made += 1
+            return True
+        with self._locked():
+            made = self._read()
+            if made >= self.max_requests:
+                return False
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text(
+                json.dumps({"requests_made": made + 1, "max_requests": self.max_requests}), "utf-8"
+            )
+            tmp.replace(self.path)
+            return True
+
+    @contextmanager
+    def _locked(self) -> Iterator[None]:
+        # A lock file of its own: the count file is replaced on every write, and a lock on a replaced file
+        # excludes no one.
+        fd = os.open(self.path.with_name(self.path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # releases the lock
+
+    def _read(self) -> int:
+        try:
+            text = self.path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return 0
+        try:
+            made = json.loads(text)["requests_made"]
+        except (ValueError, KeyError, TypeError):
+            made = None
+        if type(made) is not int or made < 0:
+            raise MemCtrlError(
+                f"{self.path} does not hold the run's request count: it reads {text[:100]!r}, not "
+                f'{{"requests_made": <int >= 0>, "max_requests": <int>}}; restore it, or delete it to count from 0'
+            )
+        return made
+
+
 class ChatCompletionsClient:
-    """``openai``'s ``chat.completions.create`` behind a disk cache and a request budget.
+    """``openai``'s ``chat.completions.create`` behind a disk cache, a request budget and a response size cap.
 
     Keyword Args:
         base_url: the API root, e.g. ``https://api.openai.com/v1`` or ``http://localhost:8000/v1``.
         model: the model name sent with each request.
         cache_dir: where answers are cached.
+        budget_path: the JSON file counting the run's requests (``RequestBudget``); ``None`` counts this
+            object's alone.
         api_key_env: the environment variable holding the key; ``""`` for a server without authentication
             (sends vLLM's placeholder key ``EMPTY``).
-        max_requests: HTTP requests allowed (retries included).
+        max_requests: HTTP requests allowed (retries included), per run with ``budget_path``.
+        max_response_bytes: the largest answer body accepted, in bytes.
         timeout_s: seconds per request.
-        max_retries: retries of one request after a 429, a 5xx, a timeout or a dropped connection.
+        max_retries: retries of one request after a 429, a 5xx, a timeout, a dropped connection or a body that is
+            not a chat completion.
         retry_base_delay_s: accepted for existing configs and unused: the ``openai`` client backs off on its own
             (exponentially, or as the server's ``Retry-After`` says).
         temperature: sampling temperature (EmbodiedBench uses 0).
@@ -161,8 +267,10 @@ class ChatCompletionsClient:
         base_url: str,
         model: str,
         cache_dir: str | Path,
+        budget_path: str | Path | None = None,
         api_key_env: str = "OPENAI_API_KEY",
         max_requests: int = 1000,
+        max_response_bytes: int = 1_000_000,
         timeout_s: float = 60.0,
         max_retries: int = 5,
         retry_base_delay_s: float = 1.0,
@@ -186,21 +294,23 @@ class ChatCompletionsClient:
             self._api_key: str | None = os.environ[api_key_env]
         else:
             self._api_key = None
-        if max_requests < 0 or max_retries < 0:
-            raise ValueError(
-                f"max_requests and max_retries must be >= 0, got {max_requests} and {max_retries}"
+        if max_requests < 0 or max_retries < 0 or max_response_bytes < 1:
+            raise ConfigError(
+                f"expert.max_requests and expert.max_retries must be >= 0 and expert.max_response_bytes >= 1, got "
+                f"{max_requests}, {max_retries} and {max_response_bytes}"
             )
         self.base_url = base_url.rstrip("/")
         self.model = model
         self.cache_dir = Path(cache_dir)
         self.api_key_env = api_key_env
-        self.max_requests = max_requests
+        self.budget = RequestBudget(max_requests, budget_path)
+        self.max_response_bytes = max_response_bytes
         self.timeout_s = timeout_s
         self.max_retries = max_retries
         self.generation = {"temperature": temperature, "max_tokens": max_tokens}
         if response_format is not None:
             self.generation["response_format"] = response_format
-        self.requests_made = 0
+        self.requests_made = 0  # by this object; the budget's count may be the whole run's
         self.cache_hits = 0
         # The HTTP client's hooks see every request the openai client sends, its retries included.
         http_client = openai.DefaultHttpxClient(
@@ -214,14 +324,29 @@ class ChatCompletionsClient:
             http_client=http_client,
         )
 
+    @property
+    def max_requests(self) -> int:
+        return self.budget.max_requests
+
     def complete(self, messages: list[dict[str, Any]]) -> str:
         """The assistant's text for ``messages`` (``""`` when it sent none), from the cache or the endpoint."""
         body = {"model": self.model, "messages": messages, **self.generation}
         encoded = json.dumps(body, sort_keys=True).encode("utf-8")
         path = self.cache_dir / f"{hashlib.sha256(encoded).hexdigest()}.json"
         if path.is_file():
-            self.cache_hits += 1
-            return json.loads(path.read_text(encoding="utf-8"))["content"]
+            try:
+                content = json.loads(path.read_text(encoding="utf-8"))["content"]
+                if not isinstance(content, str):
+                    raise TypeError(f"content is {type(content).__name__}, not a string")
+            except (OSError, ValueError, KeyError, TypeError) as err:  # a torn or edited file: one request
+                logger.warning(
+                    "skipping the unreadable cached answer %s (%s: %s; an entry is {\"model\", \"content\"}): "
+                    "asking %s again and rewriting it",
+                    path, type(err).__name__, err, self._where(),
+                )  # fmt: skip
+            else:
+                self.cache_hits += 1
+                return content
         content = self._create(body)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
@@ -232,30 +357,58 @@ class ChatCompletionsClient:
     def _create(self, body: dict[str, Any]) -> str:
         import openai  # present: the constructor imported it
 
-        remaining = self.max_requests - self.requests_made
-        if remaining <= 0:
-            raise RequestBudgetExceeded(self._budget_message())
-        # The budget caps this call's retries, so the client never sends a request past it.
-        retries = min(self.max_retries, remaining - 1)
         sent_before = self.requests_made
-        try:
-            completion = self._openai.with_options(max_retries=retries).chat.completions.create(**body)
-        except openai.APIError as err:
-            # `from None` everywhere: the client's exception holds the request, and with it the key.
-            message = self._error_message(err, self.requests_made - sent_before)
-            if retries < self.max_retries and _retryable(err) and self.requests_made >= self.max_requests:
-                raise RequestBudgetExceeded(f"{self._budget_message()}; last: {message}") from None
-            raise APIRequestError(message) from None
-        try:
-            content = completion.choices[0].message.content
-        except (AttributeError, IndexError, TypeError):
-            raise APIRequestError(
-                f"{self._where()} did not answer in the chat-completions format (choices[0].message.content): "
-                f"{self._redact(str(completion))[:300]!r}"
-            ) from None
-        return content or ""  # null content (a refusal): no plan, an invalid action
+        malformed = ""  # what the last 200 answer was, if it was not a chat completion
+        while True:
+            sent = self.requests_made - sent_before
+            remaining = self.max_requests - self.budget.used()
+            if remaining <= 0:
+                last = f"; last: {self._where()} answered HTTP 200 with {malformed}" if malformed else ""
+                raise RequestBudgetExceeded(self._budget_message() + last)
+            # The budget caps this call's retries, so the client never sends a request past it.
+            retries = min(self.max_retries - sent, remaining - 1)
+            create = self._openai.with_options(max_retries=retries).chat.completions.with_raw_response.create
+            try:
+                data = create(**body).http_response.content  # parsed here, so a malformed body can be retried
+            except openai.APIError as err:
+                if isinstance(err.__cause__, RequestBudgetExceeded):  # older openai wrap a hook's error
+                    raise err.__cause__ from None
+                # `from None` everywhere: the client's exception holds the request, and with it the key.
+                message = self._error_message(err, self.requests_made - sent_before)
+                if (
+                    retries < self.max_retries - sent
+                    and _retryable(err)
+                    and self.budget.used() >= self.max_requests
+                ):
+                    raise RequestBudgetExceeded(f"{self._budget_message()}; last: {message}") from None
+                raise APIRequestError(message) from None
+            if len(data) > self.max_response_bytes:  # refused before it is parsed or cached
+                raise APIRequestError(
+                    f"{self._where()} answered {len(data)} bytes, over expert.max_response_bytes="
+                    f"{self.max_response_bytes}; raise expert.max_response_bytes, or lower expert.max_tokens"
+                )
+            try:
+                return chat_content(data)
+            except ValueError as err:
+                malformed = self._redact(str(err))
+            sent = self.requests_made - sent_before
+            if sent > self.max_retries:
+                tries = f"{sent} request{'' if sent == 1 else 's'}"
+                raise APIRequestError(
+                    f"{self._where()} did not answer in the chat-completions format in {tries}, the last HTTP 200 "
+                    f"with {malformed}; check that base_url is the API root of a chat-completions server (e.g. "
+                    f"https://api.openai.com/v1, http://localhost:8000/v1)"
+                )
+            delay = min(MALFORMED_RETRY_DELAY_S * 2 ** (sent - 1), 8.0)  # the openai client's own backoff
+            logger.warning(
+                "%s answered HTTP 200 with %s; retrying in %.1f s (request %d of at most %d)",
+                self._where(), malformed, delay, sent, self.max_retries + 1,
+            )  # fmt: skip
+            time.sleep(delay)
 
     def _count_request(self, request: Any) -> None:
+        if not self.budget.take():  # another worker spent the run's last request
+            raise RequestBudgetExceeded(self._budget_message())
         self.requests_made += 1
 
     def _warn_on_retryable(self, response: Any) -> None:
@@ -265,7 +418,7 @@ class ChatCompletionsClient:
                 "to max_retries=%d times",
                 self._where(),
                 response.status_code,
-                self.requests_made,
+                self.budget.used(),
                 self.max_requests,
                 self.max_retries,
             )
@@ -274,10 +427,16 @@ class ChatCompletionsClient:
         return f"{self.base_url}/chat/completions (model {self.model!r})"
 
     def _budget_message(self) -> str:
+        cache = f"{self.cache_hits} answers came from the cache"
+        if self.budget.path is None:
+            return (
+                f"the expert's budget of {self.max_requests} HTTP requests to {self.base_url} is used up ({cache}); "
+                f"raise expert.max_requests, or rerun to reuse the cache in {self.cache_dir}"
+            )
         return (
-            f"the expert's budget of {self.max_requests} HTTP requests to {self.base_url} is used up "
-            f"({self.cache_hits} answers came from the cache); raise expert.max_requests, or rerun to reuse the "
-            f"cache in {self.cache_dir}"
+            f"the run's budget of {self.max_requests} HTTP requests to {self.base_url} is used up: "
+            f"{self.budget.used()} were sent in the whole run (every chunk, worker and resume), counted in "
+            f"{self.budget.path} ({cache} here); raise expert.max_requests to continue the run"
         )
 
     def _error_message(self, err: Exception, requests: int) -> str:
@@ -327,12 +486,14 @@ class OpenAIExpert(PlanningExpert):
         eb_prompt: ``"eb_alfred"`` or ``"eb_habitat"`` prompts with EmbodiedBench's own prompt for that simulator
             (its examples are picked by the subset of the observation, ``obs["eval_set"]``); ``None`` with
             MemCtrl's (``prompts.action_messages``).
-        base_url, model, cache_dir, api_key_env, max_requests, timeout_s, max_retries, retry_base_delay_s,
-        temperature, max_tokens, response_format: as for ``ChatCompletionsClient``.
+        base_url, model, cache_dir, budget_path, api_key_env, max_requests, max_response_bytes, timeout_s,
+        max_retries, retry_base_delay_s, temperature, max_tokens, response_format: as for
+        ``ChatCompletionsClient``.
 
     Examples:
         >>> expert = OpenAIExpert(base_url="https://api.openai.com/v1", model="gpt-4o-2024-08-06",
-        ...                       cache_dir="outputs/expert/cache", eb_prompt="eb_alfred")  # doctest: +SKIP
+        ...                       cache_dir="outputs/expert/cache", budget_path="outputs/expert/requests.json",
+        ...                       eb_prompt="eb_alfred")  # doctest: +SKIP
         >>> expert.reset(env); action = expert.act(env)  # doctest: +SKIP
     """
 
