@@ -2,7 +2,7 @@
 (``ExpertBuffer.load(..., in_memory=False)``) against its RAM copy (``in_memory=True``, what ``run_offline``
 uses), and the wall time of the offline stage itself.
 
-The buffer is collected first, into a temporary directory, with ``memctrl.stages.run_expert`` and the default
+The buffer is collected first, into a temporary directory, with ``memctrl.pipeline.run_expert`` and the default
 expert settings (``expert.episodes_per_subset`` episodes of each subset, the oracle with ``expert.p_random``
 failures; ``--episodes-per-subset`` collects a smaller one). For each storage, ``sample()`` (class-balanced
 ``PrioritizedSampler`` draws of ``offline.batch_size``) is timed alone, and inside a full BCE step (sample,
@@ -34,8 +34,9 @@ from collectors.expert import ExpertBuffer
 from losses import MemoryBCELoss
 from memctrl.factories import make_backbone
 from memctrl.heads import MemoryHead, make_memory_actor
+from memctrl.pipeline import run_expert, run_offline
 from memctrl.rundir import RunDir
-from memctrl.stages import run_expert, run_offline
+from memctrl.stages import offline_heads
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 
@@ -71,7 +72,7 @@ def offline_stage_seconds(cfg: DictConfig, expert_dir: Path, backbone: object, s
     output_dir = Path(tempfile.mkdtemp(dir=scratch))
     (output_dir / "expert").symlink_to(expert_dir, target_is_directory=True)
     start = time.perf_counter()
-    run_offline(cfg, backbone, RunDir(output_dir), None)
+    run_offline(cfg, backbone, RunDir(output_dir), None, offline_heads(cfg))
     return time.perf_counter() - start
 
 

@@ -15,7 +15,7 @@ The example
 2. trains a memory head μ on it online for the toy config's ``online.iterations``: ``MemoryControlEnv`` +
    torchrl's ``Collector`` (``collectors.online.make_online_collector``) + ``losses.MemoryReinforceLoss``.
    ``memctrl.train.train(cfg)`` builds its agent from ``cfg.backbone`` and takes no backbone object, so the loop
-   of ``memctrl.stages.run_reinforce`` is spelled out here.
+   of ``memctrl.pipeline.run_reinforce`` is spelled out here.
 
 Run:
     python examples/custom_agent.py

@@ -48,8 +48,9 @@ from memctrl.checkpoint import atomic_write_text
 from memctrl.config import resolve_methods, restart_stages, validate_config
 from memctrl.errors import ConfigError, run_cli
 from memctrl.factories import log_metrics, make_backbone, make_logger
+from memctrl.pipeline import stage_seed
 from memctrl.rundir import RunDir, RunLock, RunState
-from memctrl.stages import STAGES, discard, pipeline_stages, resolve_own_agent, stage_config, stage_seed
+from memctrl.stages import STAGES, discard, pipeline_stages, resolve_own_agent, stage_config
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-import memctrl.stages
+import memctrl.pipeline
 from memctrl.checkpoint import CheckpointError
 from memctrl.evaluate import evaluate
 from memctrl.rundir import RunDir, StaleStageError
@@ -92,16 +92,16 @@ def test_the_restart_stage_a_damaged_artifact_names_remakes_it(run):
 
 
 def test_a_resumed_unfinished_stage_with_changed_settings_is_refused_naming_the_key(tmp_path, monkeypatch):
-    real = memctrl.stages.train_offline_head
+    real = memctrl.pipeline.train_offline_head
 
     def killed_after_the_first_head(cfg, backbone, run, logger, name):
         real(cfg, backbone, run, logger, name)
         raise KeyboardInterrupt  # as a kill between the two offline heads
 
-    monkeypatch.setattr(memctrl.stages, "train_offline_head", killed_after_the_first_head)
+    monkeypatch.setattr(memctrl.pipeline, "train_offline_head", killed_after_the_first_head)
     with pytest.raises(KeyboardInterrupt):
         train(toy(tmp_path))
-    monkeypatch.setattr(memctrl.stages, "train_offline_head", real)
+    monkeypatch.setattr(memctrl.pipeline, "train_offline_head", real)
     state = json.loads((tmp_path / "state.json").read_text())
     assert "offline" not in state["stages"] and state["started"]["offline"]["offline.lr"] == 0.001
     with pytest.raises(StaleStageError, match=r"unfinished 'offline' stage .*offline\.lr: 0\.001 -> 0\.5.*"
@@ -115,7 +115,7 @@ def test_a_resumed_unfinished_stage_with_changed_settings_is_refused_naming_the_
 
 
 def test_an_expert_buffer_never_mixes_settings(tmp_path, monkeypatch):
-    real = memctrl.stages.collect_expert_chunk
+    real = memctrl.pipeline.collect_expert_chunk
     calls = []
 
     def killed_after_two_chunks(*args):
@@ -124,10 +124,10 @@ def test_an_expert_buffer_never_mixes_settings(tmp_path, monkeypatch):
         calls.append(args)
         real(*args)
 
-    monkeypatch.setattr(memctrl.stages, "collect_expert_chunk", killed_after_two_chunks)
+    monkeypatch.setattr(memctrl.pipeline, "collect_expert_chunk", killed_after_two_chunks)
     with pytest.raises(KeyboardInterrupt):
         train(toy(tmp_path, "stage=expert", "checkpoint.expert_chunk=2"))
-    monkeypatch.setattr(memctrl.stages, "collect_expert_chunk", real)
+    monkeypatch.setattr(memctrl.pipeline, "collect_expert_chunk", real)
     chunks = sorted(p.name for p in RunDir(tmp_path).expert_chunks.iterdir())
     with pytest.raises(StaleStageError, match=r"unfinished 'expert' stage .*expert\.p_random: 0\.5 -> 0\.0"):
         train(toy(tmp_path, "stage=expert", "checkpoint.expert_chunk=2", "expert.p_random=0.0"))
@@ -202,17 +202,17 @@ def test_a_resumed_online_stage_makes_the_head_an_uninterrupted_run_makes(finish
     for out in (whole, resumed):
         shutil.copytree(finished, out)
     train(toy(whole, *online, "restart_stage=online"))
-    real = memctrl.stages._save
+    real = memctrl.pipeline._save
 
     def killed_after_iteration_2(path, head, optimizer, step, *args, **kwargs):
         real(path, head, optimizer, step, *args, **kwargs)
         if path.name == "head_rl.pt" and step == 2:
             raise KeyboardInterrupt  # as a kill right after the checkpoint
 
-    monkeypatch.setattr(memctrl.stages, "_save", killed_after_iteration_2)
+    monkeypatch.setattr(memctrl.pipeline, "_save", killed_after_iteration_2)
     with pytest.raises(KeyboardInterrupt):
         train(toy(resumed, *online, "restart_stage=online"))
-    monkeypatch.setattr(memctrl.stages, "_save", real)
+    monkeypatch.setattr(memctrl.pipeline, "_save", real)
     train(toy(resumed, *online))  # resumes at iteration 2
     head = Path("heads/head_rl/model.safetensors")
     assert (resumed / head).read_bytes() == (whole / head).read_bytes()
