@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from memctrl.checkpoint import atomic_write_text
-from memctrl.methods import canonical
+from memctrl.methods import METHODS
 from memctrl.metrics import paired_comparisons
 from memctrl.report import paired_table
 from memctrl.rundir import flatten, is_under
@@ -35,8 +35,8 @@ FREE_KEYS = {"seed", "output_dir", "stage", "restart_stage", "progress", "torch_
 
 
 def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
-    """Each run's ``results.json`` (a run directory or the file itself), checked to differ only in free keys.
-    Method names from before the rename are mapped to today's (``memctrl.methods.LEGACY_NAMES``)."""
+    """Each run's ``results.json`` (a run directory or the file itself), checked to name only methods of
+    ``memctrl.methods.METHODS`` and to differ only in free keys."""
     if len(paths) < 2:
         raise ValueError(f"compare needs at least 2 runs, got {len(paths)}")
     runs = []
@@ -47,8 +47,11 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
                 f"no results.json at {file}: run `python -m memctrl.train output_dir={path}` first"
             )
         run = json.loads(file.read_text())
-        # Runs made before the method rename name head_paper "head_offline": read them under today's names.
-        run["methods"] = {canonical(name): value for name, value in run.get("methods", {}).items()}
+        if unknown := sorted(set(run.get("methods", {})) - set(METHODS)):
+            raise ValueError(
+                f"{file} has results for unknown methods {unknown}; valid methods: {list(METHODS)} (a run made "
+                f"before the method rename names head_paper 'head_offline': rename its keys to compare it)"
+            )
         runs.append(run)
     first = flatten(runs[0].get("config", {}))
     for path, run in zip(paths[1:], runs[1:], strict=True):

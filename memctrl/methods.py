@@ -77,9 +77,6 @@ METHODS: dict[str, Method] = {
 # The rivals in the paired table, in column order: a head must beat the strongest gates that do not learn.
 RIVALS = ("none", "complete", "novelty", "rule", "random", "random1")
 
-# Names used before the rename, read back from old runs' results.json by memctrl.compare.
-LEGACY_NAMES = {"head_offline": "head_paper", "random_offline": "random_paper"}
-
 
 def available_methods(trained: set[str], *, babyai: bool) -> list[str]:
     """What ``eval.methods: auto`` evaluates: every method whose head (or copied head) is in ``trained`` and that the
@@ -129,8 +126,3 @@ def check_methods(methods: Sequence[str], *, babyai: bool = True) -> None:
 def evaluation_order(methods: Sequence[str]) -> list[str]:
     """``methods`` with every head before the controls that copy its keep rate."""
     return sorted(methods, key=lambda name: METHODS[name].copies is not None)
-
-
-def canonical(name: str) -> str:
-    """A method's current name, for one read back from a run made before the rename."""
-    return LEGACY_NAMES.get(name, name)

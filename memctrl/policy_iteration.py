@@ -87,7 +87,7 @@ def _rounds(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, round
         history.append({"round": r, **{k: v for k, v in stats.items() if k != "delta_table"}})
         log_metrics(logger, {f"rollout/cpi_{k}": v for k, v in history[-1].items() if k != "round"}, r)
     if rounds > 1:
-        from memctrl.visualize import plot_rounds
+        from memctrl.plots import plot_rounds
 
         directory = RunDir(output_dir).policy_iteration
         atomic_write_text(directory / "rounds.json", json.dumps(history, indent=2))

@@ -13,8 +13,7 @@ from minigrid.envs.babyai.core.verifier import GoToInstr, OpenInstr, PickupInstr
 
 from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv, OracleExpert
 from memctrl.envs.babyai.env import EVAL_EPISODES, MAX_INVALID, MAX_STEPS, SUCCESS_FEEDBACK, episode_seed
-from memctrl.envs.babyai.skills import manhattan
-from memctrl.envs.babyai.tasks import (
+from memctrl.envs.babyai.instructions import (
     NOTE_TEMPLATES,
     FitsKey,
     ForPurpose,
@@ -30,6 +29,7 @@ from memctrl.envs.babyai.tasks import (
     parse_instruction,
     render_instruction,
 )
+from memctrl.envs.babyai.skills import manhattan
 
 INVALID = "Last action is invalid. "
 

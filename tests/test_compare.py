@@ -70,18 +70,15 @@ def test_compare_names_a_missing_run_and_needs_two(tmp_path):
         load_runs([tmp_path / "a"])
 
 
-def test_runs_made_before_the_rename_are_read_under_todays_names(tmp_path):
-    from pathlib import Path
-
+def test_a_run_with_an_unknown_method_stops_with_its_name_and_the_valid_ones(tmp_path):
     paths = []
     for seed in (0, 1):
         directory = tmp_path / f"old{seed}"
         directory.mkdir()
-        results = {"methods": {"complete": _method([0, 1, 0, 1], 1.0), "head_offline": _method([1, 1, 0, 1], 0.9),
-                               "random_offline": _method([0, 1, 0, 0], 0.9)},
+        results = {"methods": {"complete": _method([0, 1, 0, 1], 1.0), "head_offline": _method([1, 1, 0, 1], 0.9)},
                    "config": {"seed": seed, "output_dir": str(directory)}}  # fmt: skip
         (directory / "results.json").write_text(json.dumps(results))
-        paths.append(Path(directory))
-    comparison = compare_runs(load_runs(paths))
-    assert set(comparison["methods"]) == {"complete", "head_paper", "random_paper"}
-    assert comparison["paired"]["head_paper"]["random"]["diff"] == pytest.approx(0.5)
+        paths.append(directory)
+    with pytest.raises(ValueError, match=r"old0/results.json has results for unknown methods \['head_offline'\]; "
+                                         r"valid methods: \['none', 'complete'"):  # fmt: skip
+        load_runs(paths)

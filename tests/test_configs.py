@@ -14,7 +14,8 @@ from memctrl.errors import ConfigError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PRIMARY = sorted(p.stem for p in CONFIGS.glob("*.yaml") if p.stem != "pretrain_agent")
-RECIPES = sorted(p.stem for p in (CONFIGS / "recipes").glob("*.yaml"))
+# recipes/_*.yaml are parts that the recipes compose, not recipes
+RECIPES = sorted(p.stem for p in (CONFIGS / "recipes").glob("*.yaml") if not p.stem.startswith("_"))
 BACKBONES = sorted(p.stem for p in (CONFIGS / "backbone").glob("*.yaml"))
 
 
@@ -40,11 +41,32 @@ def test_every_recipe_composes_and_its_compute_note_matches_what_it_composes(rec
 
 @pytest.mark.parametrize("backbone", [b for b in BACKBONES if b != "planner"])
 def test_every_hf_backbone_choice_holds_exactly_the_keys_hfbackbone_reads(backbone):
-    from memctrl.backbones.hf import HF_KEYS
+    from memctrl.backbones.hf_options import HF_KEYS
 
     cfg = _compose("default", [f"backbone={backbone}", "backbone.model=DIR"])
     assert set(cfg.backbone) == {"kind", *HF_KEYS}
     assert "p_distract" not in cfg.backbone  # no planner keys in an HF run
+
+
+@pytest.mark.parametrize("model", [b for b in BACKBONES if b not in ("hf", "planner")])
+def test_every_model_file_starts_from_hf_yaml_and_sets_only_what_differs(model):
+    from omegaconf import OmegaConf
+
+    hf = OmegaConf.load(CONFIGS / "backbone" / "hf.yaml")
+    own = OmegaConf.load(CONFIGS / "backbone" / f"{model}.yaml")
+    assert list(own.pop("defaults")) == ["hf", "_self_"]
+    assert set(own) <= set(hf) and all(own[key] != hf[key] for key in own), OmegaConf.to_yaml(own)
+
+
+def test_hf_options_are_the_hfbackbone_constructor_and_from_config_keys(tmp_path):
+    from memctrl.backbones.hf import HFBackbone
+    from memctrl.backbones.hf_options import HF_KEYS, HFOptions
+
+    assert HF_KEYS[0] == "model" and HFOptions(model="DIR").prompt == "full"
+    with pytest.raises(ValueError, match=r"unknown backbone keys \['pooled'\] for kind 'hf'; valid: \['attn_"):
+        HFBackbone.from_config({"kind": "hf", "model": "DIR", "pooled": "mean"})
+    with pytest.raises(ValueError, match=r"pooling 'max' is not supported; valid: \('last', 'mean'\)"):
+        HFBackbone(str(tmp_path), pooling="max")  # checked before anything loads
 
 
 def test_the_hf_backbone_needs_no_other_flag():

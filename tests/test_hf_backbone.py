@@ -9,6 +9,7 @@ from tiny_models import KINDS, SAMPLE_ACTIONS, sample_observation, tiny_model_di
 
 from memctrl.backbones import prompts
 from memctrl.backbones.base import RESPONSE_KEYS, Backbone
+from memctrl.backbones.compact_prompts import COMPACT_ROLE, compact_answer
 from memctrl.backbones.decoding import decode_plan
 from memctrl.backbones.hf import HFBackbone
 from memctrl.memory import MemoryEntry
@@ -367,7 +368,7 @@ def test_compact_prompt_is_header_image_memory_then_actions():
     assert [item["type"] for item in content] == ["text", "image", "text", "text"]
     header, memory, tail = content[0]["text"], content[2]["text"], content[3]["text"]
     assert (
-        header.startswith(prompts.COMPACT_ROLE)
+        header.startswith(COMPACT_ROLE)
         and "Step 4." in header
         and observation["description"] in header
     )
@@ -376,7 +377,7 @@ def test_compact_prompt_is_header_image_memory_then_actions():
         and "Action: open the grey door. Last action is invalid." in memory
     )
     assert "Actions: turn left, turn right, navigate to the red ball" in tail and "executable_plan: [" in tail
-    assert decode_plan(prompts.compact_answer("pick up the red ball"), SAMPLE_ACTIONS) == [
+    assert decode_plan(compact_answer("pick up the red ball"), SAMPLE_ACTIONS) == [
         "pick up the red ball"
     ]
     embed, _ = prompts.embed_messages(observation, INSTRUCTION, style="compact")

@@ -14,6 +14,7 @@ from test_hf_backbone import INSTRUCTION, CallCounter, batch, entry
 from tiny_models import LLAVA, SAMPLE_ACTIONS, sample_observation, tiny_model_dir
 
 from memctrl.backbones import prompts
+from memctrl.backbones.compact_prompts import compact_lead
 from memctrl.backbones.hf import HFBackbone
 from memctrl.backbones.prefix_cache import PrefixCache, prefix_lengths
 
@@ -123,9 +124,7 @@ def test_compact_prompt_reuses_only_its_lead():
     plain, reusing = pair(LLAVA, prompt="compact", describe_observation=True)
     for step in episode_steps(3):
         assert reusing.act_and_embed(*step)[0] == plain.act_and_embed(*step)[0]
-    lead = reusing.processor.tokenizer(prompts.compact_lead(INSTRUCTION), add_special_tokens=False)[
-        "input_ids"
-    ]
+    lead = reusing.processor.tokenizer(compact_lead(INSTRUCTION), add_special_tokens=False)["input_ids"]
     key = next(iter(reusing.prefix_cache.entries))
     assert len(lead) - 1 <= len(key) <= len(lead) + 2  # the template's opening plus the lead
 

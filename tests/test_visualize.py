@@ -18,18 +18,10 @@ from torchrl.record.loggers import get_logger
 
 from memctrl.checkpoint import CheckpointError
 from memctrl.factories import make_embodied_env
+from memctrl.filmstrip import Episode, FilmstripLayout, Frame, grey_out, play_episode, render_filmstrip
 from memctrl.heads import MemoryHead
-from memctrl.visualize import (
-    CURVES_SIZE,
-    Episode,
-    FilmstripLayout,
-    Frame,
-    grey_out,
-    play_episode,
-    read_scalar,
-    render_filmstrip,
-    visualize,
-)
+from memctrl.plots import CURVES_SIZE, read_scalar
+from memctrl.visualize import visualize
 
 ROOT = Path(__file__).resolve().parents[1]
 INSET = 4  # px trimmed off each tile's edges, where resampling meets the background

@@ -4,17 +4,13 @@
 # python -m memctrl.train backbone=gemma3_12b backbone.model=/models/gemma-3-12b-it             # offline
 # Compute (estimate, not measured): 12.2 B params, 24.4 GB of bf16 weights; needs a 40 GB or larger GPU.
 defaults:
-  - hf
+  - hf                              # configs/backbone/hf.yaml: every key and its CPU default
   - _self_
 
+# What differs from hf.yaml:
 model: google/gemma-3-12b-it        # hub id, or a local directory holding config.json
 dtype: bfloat16                     # Gemma-3 overflows in float16
 device: cuda                        # cpu | cuda | cuda:N
 attn_implementation: sdpa           # sdpa | eager (Gemma-3 has no flash-attention path in transformers)
-trust_remote_code: false            # the class ships with transformers
-embedding_layer: -1                 # index into hidden_states (0 = input embeddings, -1 = last, normed)
-pooling: last                       # last | mean, over the prompt up to the current image's last token
 max_new_tokens: 1024                # tokens per response (EmbodiedBench allows 2048; a plan is 300-600)
 image_size: 896                     # px, head_rgb resized to a square (SigLIP's input: 896 px = 256 tokens)
-context_images: 0                   # images of the last k kept observations added to the prompt
-prefix_cache: true                  # reuse the episode prefix's KV; each kept prefix costs its KV in GPU memory

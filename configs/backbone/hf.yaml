@@ -1,5 +1,7 @@
 # Any Hugging Face image-text-to-text model as the frozen agent (memctrl/backbones/hf.py). Set backbone.model.
 # python -m memctrl.train backbone=hf backbone.model=DIR
+# The keys are HFOptions' fields (memctrl/backbones/hf_options.py; tests/test_configs.py holds them equal); the
+# model files beside this one start from it and set only what differs.
 kind: hf
 model: null                           # a hub id or a local directory holding config.json (required)
 dtype: float32                        # float32 | bfloat16 | float16 | auto

@@ -19,6 +19,7 @@ import torch
 from memctrl.agent.teacher import MEMORY_POLICIES, Actor, Demonstration, demonstrations
 from memctrl.agent.tokenizer import ASSISTANT, END, IMAGE
 from memctrl.backbones import prompts
+from memctrl.backbones.compact_prompts import compact_answer
 from memctrl.backbones.hf import resize_image
 from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
 from memctrl.envs.babyai.env import TRAIN_EPISODES
@@ -71,7 +72,7 @@ def encode(processor: Any, batch: list[Demonstration], cfg: Any) -> dict[str, to
     for demo in batch:
         messages, arrays = chat(demo, cfg)
         prompt = processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
-        texts.append(f"{prompt}{prompts.compact_answer(demo.action)} {END}")
+        texts.append(f"{prompt}{compact_answer(demo.action)} {END}")
         images.append([resize_image(array, cfg.image_size) for array in arrays])
     side, processor.tokenizer.padding_side = processor.tokenizer.padding_side, "right"
     try:
@@ -128,7 +129,7 @@ def corpus(cfg: Any, seed: int) -> list[str]:
     """Texts the vocabulary is collected from: train-split prompts in both styles and the answers' format."""
     rng = np.random.default_rng([seed, 10**6])
     envs = {subset: BabyAIEBEnv(subset, split="train", render=False) for subset in SUBSETS}
-    texts = [prompts.compact_answer("turn left")]
+    texts = [compact_answer("turn left")]
     for env in envs.values():
         for _ in range(cfg.vocab_episodes):
             demos = demonstrations(

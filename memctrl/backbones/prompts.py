@@ -24,17 +24,11 @@ and the episode's action names only, so the embedding the memory head reads (poo
 ``memctrl.backbones.hf``) is the same whether it comes from the acting prompt or from :func:`embed_messages`
 (given the same action names), and the image's special tokens make that span tokenize identically in both.
 
-Two prompt styles (``HFBackbone(prompt=...)``): ``"full"`` is the EmbodiedBench-shaped prompt above; ``"compact"``
-(:data:`COMPACT_ROLE`) is a short one any model can use, sized for small agents trained here (``memctrl.agent``):
-a role line, the instruction, the step number and the observation's description, the current image, the memory as
-a history (:func:`render_history`), the action names and a one-line answer format (``executable_plan: [<action
-name>]``, which ``decode_plan`` decodes by name). Its layout is the one the trained agent learnt (unchanged): the
-header and image first, the memory right after the image; its episode-constant lead is only the role line and the
-instruction (:func:`compact_lead`). ``"lean"`` is the compact prompt less its three constant lines (the role line, the
-action names and the answer format): the format a model trained here learns (``memctrl.agent``), which it needs
-no telling; it halves a training row with the agent's phrase tokens (``notes``: docs/agent.md). The full prompt does that only with ``memory_first=True`` (``HFBackbone``'s
-``embedding_span="context"``, whose embedding pools up to the end of the memory block, so it reads
-``(O_c, I, c)`` and still nothing that follows). ``describe_observation=False`` leaves the current observation's
+Two prompt styles (``HFBackbone(prompt=...)``): ``"full"`` is the EmbodiedBench-shaped prompt above; the short
+``"compact"`` and ``"lean"`` ones live in compact_prompts.py, to which the functions here dispatch on ``style``.
+Their layout puts the memory right after the current image. The full prompt does that only with
+``memory_first=True`` (``HFBackbone``'s ``embedding_span="context"``, whose embedding pools up to the end of the
+memory block, so it reads ``(O_c, I, c)`` and still nothing that follows). ``describe_observation=False`` leaves the current observation's
 description out of the header (the context's entries keep theirs: they are the memory's only record of what was
 seen), so the agent must read the current view from the image.
 
@@ -47,17 +41,17 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
-
+from memctrl.backbones.compact_prompts import (
+    COMPACT_STYLES,
+    ChatPrompt,
+    compact_header,
+    compact_lead,
+    compact_memory_block,
+    compact_messages,
+)
 from memctrl.memory import MemoryEntry
 
-# A chat (list of messages with image placeholders) and its images, in placeholder order.
-ChatPrompt = tuple[list[dict[str, Any]], list[np.ndarray]]
-
-PROMPT_STYLES = ("full", "compact", "lean")
-COMPACT_STYLES = ("compact", "lean")  # the short styles; lean = compact less its role, action-list and reply lines
-COMPACT_ROLE = "You are a robot in a house of rooms. Choose the next action for the instruction."
-COMPACT_ANSWER = "executable_plan: [{action}]"  # decode_plan reads the bracketed name
+PROMPT_STYLES = ("full", *COMPACT_STYLES)
 HEADER_START = "\n\n## Current"  # the full-style header's opening, which ends the episode text
 
 ROLE = (
@@ -174,13 +168,6 @@ def render_context(context: Sequence[MemoryEntry]) -> str:
     return "\n".join(lines)
 
 
-def compact_lead(instruction: str, style: str = "compact") -> str:
-    """The short prompts' opening, the same at every step of an episode: the role line (compact only) and the
-    instruction."""
-    task = f"Instruction: {instruction.rstrip('.')}."
-    return task if style == "lean" else f"{COMPACT_ROLE}\n{task}"
-
-
 def observation_header(
     observation: dict[str, Any], instruction: str, *, style: str = "full", describe_observation: bool = True
 ) -> str:
@@ -188,31 +175,15 @@ def observation_header(
 
     ``"full"``: the current observation's description (the instruction is in the episode text before it, see
     :func:`episode_text`). ``"compact"`` opens with :func:`compact_lead` (role and instruction) and gives the step
-    number (``observation["env_step"]``), which the full prompt leaves to the memory's step labels.
+    number (:func:`~memctrl.backbones.compact_prompts.compact_header`).
     """
     _check_style(style)
     description = observation.get("description") if describe_observation else None
     if style in COMPACT_STYLES:
-        text = compact_lead(instruction, style)
-        if "env_step" in observation:
-            text += f"\nStep {observation['env_step']}."
-        if description:
-            text += f"\nObservation: {description}"
-        return text + "\nView:"
+        return compact_header(observation, instruction, style, description)
     if description:
         return f"{HEADER_START} observation: {description}\n## Current view:"
     return f"{HEADER_START} view:"
-
-
-def render_history(context: Sequence[MemoryEntry]) -> str:
-    """The compact style's memory: one line per kept step, oldest first,
-    ``Step {step}: {description} Action: {action}. {feedback}``."""
-    lines = []
-    for entry in context:
-        description = entry.observation.get("description")
-        seen = f" {description}" if description else ""
-        lines.append(f"Step {entry.step}:{seen} Action: {entry.action}. {entry.feedback}")
-    return "\n".join(lines)
 
 
 def memory_block(context: Sequence[MemoryEntry], style: str = "full") -> str:
@@ -222,9 +193,7 @@ def memory_block(context: Sequence[MemoryEntry], style: str = "full") -> str:
     whatever follows, so a span ending there tokenizes alike in the acting and the embedding prompt."""
     _check_style(style)
     if style in COMPACT_STYLES:
-        return (
-            "\nMemory (oldest first):\n" + render_history(context) if context else "\nMemory: empty."
-        ) + "\n"
+        return compact_memory_block(context)
     if not context:
         return "\n\n## Your memory: empty.\n"
     return (
@@ -232,49 +201,6 @@ def memory_block(context: Sequence[MemoryEntry], style: str = "full") -> str:
         + render_context(context)
         + "\n"
     )
-
-
-def compact_messages(
-    observation: dict[str, Any],
-    instruction: str,
-    context: Sequence[MemoryEntry],
-    action_names: Sequence[str],
-    *,
-    describe_observation: bool = True,
-    style: str = "compact",
-) -> ChatPrompt:
-    """The compact acting prompt: ``[header, current image, memory, actions, answer format, restated task]``;
-    ``style="lean"`` leaves out the role line, the actions and the answer format.
-
-    The instruction and the current observation's description are restated last, right before the answer: the
-    header must come first (the embedding span), but a small model trained from scratch finds what sits a fixed
-    distance before its answer long before it learns to look things up hundreds of tokens back (with rotary
-    positions, attending "k tokens back" is one head; finding "the tokens after 'Instruction:'" needs an
-    induction circuit). Measured on val: docs/agent.md.
-    """
-    description = observation.get("description") if describe_observation else None
-    tail = ""
-    if style != "lean":
-        tail = (
-            f"Actions: {', '.join(action_names)}.\n"
-            f"Reply with the next action in this format: {COMPACT_ANSWER.format(action='action name')}\n"
-        )
-    if description:
-        tail += f"Now: {description}\n"
-    tail += f"Instruction: {instruction.rstrip('.')}."
-    content = [
-        {"type": "text", "text": observation_header(observation, instruction, style=style,
-                                                     describe_observation=describe_observation)},
-        {"type": "image"},
-        {"type": "text", "text": memory_block(context, style)},
-        {"type": "text", "text": tail},
-    ]  # fmt: skip
-    return [{"role": "user", "content": content}], [observation["head_rgb"]]
-
-
-def compact_answer(action: str) -> str:
-    """The reply the compact prompt asks for (what an agent trained on it says)."""
-    return COMPACT_ANSWER.format(action=action)
 
 
 def episode_text(instruction: str, action_names: Sequence[str]) -> str:

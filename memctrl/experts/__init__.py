@@ -10,8 +10,9 @@ counts as an invalid action) and ``update(info)``.
 
 from __future__ import annotations
 
-from memctrl.experts.api import APIRequestError, OpenAIExpert, RequestBudgetExceeded
+from memctrl.experts.api import APIRequestError, OpenAIExpert
 from memctrl.experts.base import INVALID_ACTION, Expert, PlanningExpert
+from memctrl.experts.budget import RequestBudgetExceeded
 from memctrl.experts.hf import HFExpert
 
 __all__ = [

@@ -31,76 +31,24 @@ What a run costs and what it leaves behind:
 
 from __future__ import annotations
 
-import base64
-import fcntl
 import hashlib
-import io
 import json
 import logging
 import os
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
-
-import numpy as np
-from PIL import Image
 
 from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS, eb_action_messages
 from memctrl.backbones.prompts import action_messages
 from memctrl.errors import ConfigError, MemCtrlError, MissingDependencyError
 from memctrl.experts.base import PlanningExpert
+from memctrl.experts.budget import RequestBudget, RequestBudgetExceeded
+from memctrl.experts.chat_format import RESPONSE_FORMAT, chat_content, openai_messages
 from memctrl.memory import MemoryEntry
 
 logger = logging.getLogger(__name__)
-
-# EmbodiedBench's vlm_generation_guide as standard JSON Schema: EmbodiedBench writes `"type": "json_object"`,
-# which is not a JSON Schema type and is refused by schema-guided decoders such as vLLM's.
-EB_RESPONSE_SCHEMA: dict[str, Any] = {
-    "type": "object",
-    "properties": {
-        "visual_state_description": {
-            "type": "string",
-            "description": "Description of current state from the visual image",
-        },
-        "reasoning_and_reflection": {
-            "type": "string",
-            "description": "summarize the history of interactions and any available environmental feedback. "
-            "Additionally, provide reasoning as to why the last action or plan failed and did not finish the task",
-        },
-        "language_plan": {
-            "type": "string",
-            "description": "The list of actions to achieve the user instruction. Each action is started by the step "
-            "number and the action name",
-        },
-        "executable_plan": {
-            "type": "array",
-            "description": "A list of actions needed to achieve the user instruction, with each action having an "
-            "action ID and a name. Do not output empty list.",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "action_id": {
-                        "type": "integer",
-                        "description": "The action ID to select from the available actions given by the prompt",
-                    },
-                    "action_name": {"type": "string", "description": "The name of the action"},
-                },
-                "required": ["action_id", "action_name"],
-            },
-        },
-    },
-    "required": ["visual_state_description", "reasoning_and_reflection", "language_plan", "executable_plan"],
-}
-RESPONSE_FORMAT = {
-    "type": "json_schema",
-    "json_schema": {"name": "embodied_planning", "schema": EB_RESPONSE_SCHEMA},
-}
-
-
-class RequestBudgetExceeded(MemCtrlError, RuntimeError):
-    """The expert, or with a ``budget_path`` the whole run, used up its ``max_requests`` HTTP requests."""
 
 
 class APIRequestError(MemCtrlError, RuntimeError):
@@ -126,116 +74,6 @@ RETRIED_STATUSES = (408, 409, 429)
 # The first wait before retrying a 200 that was not a chat completion, doubled for each next retry up to 8 s: the
 # openai client's own schedule (INITIAL_RETRY_DELAY, MAX_RETRY_DELAY) for the errors it retries.
 MALFORMED_RETRY_DELAY_S = 0.5
-
-
-def image_data_url(rgb: np.ndarray) -> str:
-    """A ``data:image/png;base64,...`` URL of a uint8 ``H×W×3`` image."""
-    buffer = io.BytesIO()
-    Image.fromarray(np.asarray(rgb, dtype=np.uint8)).save(buffer, format="PNG")
-    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
-
-
-def openai_messages(messages: list[dict[str, Any]], images: Sequence[np.ndarray]) -> list[dict[str, Any]]:
-    """``prompts``' messages with their ``{"type": "image"}`` placeholders replaced by image data URLs, in order."""
-    pending = iter(images)
-    out = []
-    for message in messages:
-        content = [
-            {"type": "image_url", "image_url": {"url": image_data_url(next(pending))}}
-            if part["type"] == "image"
-            else part
-            for part in message["content"]
-        ]
-        out.append({**message, "content": content})
-    return out
-
-
-def chat_content(data: bytes) -> str:
-    """The assistant's text in a chat-completions body (``""`` for null content, a refusal).
-
-    Raises ``ValueError`` saying what the body is instead: not JSON, or JSON without ``choices[0].message``.
-    """
-    try:
-        completion = json.loads(data)
-    except ValueError as err:  # JSONDecodeError and UnicodeDecodeError
-        raise ValueError(f"a body that is not JSON ({err}): {data[:200]!r}") from None
-    try:
-        message = completion["choices"][0]["message"]
-        content = message.get("content")
-    except (KeyError, IndexError, TypeError, AttributeError):
-        raise ValueError(f"JSON without choices[0].message: {json.dumps(completion)[:200]}") from None
-    if content is not None and not isinstance(content, str):
-        raise ValueError(
-            f"choices[0].message.content that is a {type(content).__name__}, not a string or null"
-        )
-    return content or ""
-
-
-class RequestBudget:
-    """At most ``max_requests`` HTTP requests: this object's, or with ``path`` the whole run's.
-
-    With a ``path`` the count is kept in that JSON file, ``{"requests_made": n, "max_requests": m}``, read and
-    rewritten (written aside, then renamed) under an ``fcntl`` lock on ``<path>.lock`` for every request, so that
-    the experts of every chunk and worker process of a run, and the run after a resume, spend one budget. The limit
-    is always this object's ``max_requests``: a resumed run may raise it.
-    """
-
-    def __init__(self, max_requests: int, path: str | Path | None = None) -> None:
-        self.max_requests = max_requests
-        self.path = None if path is None else Path(path)
-        self._made = 0  # the count when there is no file
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.used()  # a damaged count fails here, before any request
-
-    def used(self) -> int:
-        """The requests sent so far."""
-        return self._made if self.path is None else self._read()
-
-    def take(self) -> bool:
-        """Counts one more request, or returns ``False`` (counting nothing) when none is left."""
-        if self.path is None:
-            if self._made >= self.max_requests:
-                return False
-            self._made += 1
-            return True
-        with self._locked():
-            made = self._read()
-            if made >= self.max_requests:
-                return False
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            tmp.write_text(
-                json.dumps({"requests_made": made + 1, "max_requests": self.max_requests}), "utf-8"
-            )
-            tmp.replace(self.path)
-            return True
-
-    @contextmanager
-    def _locked(self) -> Iterator[None]:
-        # A lock file of its own: the count file is replaced on every write, and a lock on a replaced file
-        # excludes no one.
-        fd = os.open(self.path.with_name(self.path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
-            yield
-        finally:
-            os.close(fd)  # releases the lock
-
-    def _read(self) -> int:
-        try:
-            text = self.path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            return 0
-        try:
-            made = json.loads(text)["requests_made"]
-        except (ValueError, KeyError, TypeError):
-            made = None
-        if type(made) is not int or made < 0:
-            raise MemCtrlError(
-                f"{self.path} does not hold the run's request count: it reads {text[:100]!r}, not "
-                f'{{"requests_made": <int >= 0>, "max_requests": <int>}}; restore it, or delete it to count from 0'
-            )
-        return made
 
 
 class ChatCompletionsClient:

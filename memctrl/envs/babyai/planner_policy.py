@@ -4,7 +4,7 @@ Its knowledge of the world is exactly the current observation plus the context i
 observations, the actions taken there and the env's feedback); it keeps no state between calls, apart from
 the random generator that drives its imperfections. Each call it:
 
-1. parses the instruction (``memctrl.envs.babyai.tasks.parse_instruction``);
+1. parses the instruction (``memctrl.envs.babyai.instructions.parse_instruction``);
 2. works out from what it knows which goals are done (a successful ``pick up the X`` in context or X in hand,
    a successful ``navigate to the X``, a door seen open, a successful put-down while facing the fixed object;
    goals are done in order, so every goal before one known done is done too),
@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from memctrl.envs.babyai.tasks import (
+from memctrl.envs.babyai.instructions import (
     FitsKey,
     ForPurpose,
     Goal,

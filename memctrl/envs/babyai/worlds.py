@@ -18,11 +18,9 @@ from minigrid.core.constants import COLOR_NAMES
 from minigrid.core.world_object import Ball, Box, Door, Key, WorldObj
 from minigrid.envs.babyai.core.verifier import ObjDesc
 
-from memctrl.envs.babyai.skills import door_fronts, manhattan, visible_positions
-from memctrl.envs.babyai.tasks import (
+from memctrl.envs.babyai.instructions import (
     NOTE_TEMPLATES,
     OBJECT_TYPES,
-    ConditionalInstr,
     FitsKey,
     ForPurpose,
     Goal,
@@ -31,14 +29,12 @@ from memctrl.envs.babyai.tasks import (
     Named,
     Note,
     OpensDoor,
-    ResolvedGoal,
     SameRoomAs,
-    SequenceInstr,
     StartRoom,
     StartSide,
-    Task,
-    leaf_instr,
 )
+from memctrl.envs.babyai.skills import door_fronts, manhattan, visible_positions
+from memctrl.envs.babyai.tasks import ConditionalInstr, ResolvedGoal, SequenceInstr, Task, leaf_instr
 
 ROOMS = ((0, 0), (1, 0), (0, 1), (1, 1))
 # (room, wall index) of the four walls between rooms in a 2×2 RoomGrid; wall index 0 = east, 1 = south.

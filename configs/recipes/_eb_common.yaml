@@ -1,0 +1,20 @@
+# @package _global_
+# What every EB recipe shares (composed by configs/recipes/eb_<env>_<backbone>.yaml): GPT-4o as the expert, the
+# paper's online RL from scratch, and the evaluation of one EmbodiedBench subset on one simulator.
+# A part, not a recipe: the recipes add the env half (_eb_alfred.yaml or _eb_habitat.yaml) and the backbone.
+defaults:
+  - override /expert: openai          # GPT-4o (configs/expert/openai.yaml)
+
+expert:
+  max_requests: 3000                  # requests per run, retries included
+  episodes_per_subset: 50             # every episode of an EmbodiedBench subset
+
+online:
+  iterations: 40                      # collector batches
+  episodes_per_batch: 32              # complete episodes per batch
+  init: scratch                       # from scratch, as in the paper (hindsight labels need BabyAI-EB)
+
+eval:
+  methods: [none, complete, simple, head_paper, head_rl, random_paper, random_rl, novelty]
+  episodes: 50                        # an EmbodiedBench subset
+  num_envs: 1                         # one simulator

@@ -1,0 +1,17 @@
+# @package _global_
+# The EB-Habitat half of an EB recipe (composed by configs/recipes/eb_habitat_<backbone>.yaml): the env and
+# EmbodiedBench's own prompt for it.
+# Needs EmbodiedBench + habitat-sim 0.3.0 / habitat-lab v0.3.0 installed into this env, the Habitat pickles
+# (`git lfs pull`) and `data -> <EmbodiedBench>/embodiedbench/envs/eb_habitat/data` in the working directory.
+#
+# Compute (estimates, not measured here):
+# - simulator: habitat-sim 0.3.0 rendering headless with EGL on the same GPU (about 1-2 GB of GPU memory),
+#   about 3 GB RAM and 1-2 CPU cores per env; no X server.
+# - expert: GPT-4o at about 4-6 k input tokens (image 255 tokens) and 300-600 output tokens per call, about
+#   US$0.017 per call at 2025 prices; EmbodiedBench-style open-loop plans need about 3-8 calls per episode, so
+#   collecting 50 episodes x 5 subsets takes about 750-2000 calls.
+defaults:
+  - override /env: eb_habitat
+
+backbone:
+  prompt: eb_habitat                 # EmbodiedBench's own prompt text, with its 10 in-context examples
