@@ -44,6 +44,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 
 from collectors.online import MemoryEnvFactory, make_online_collector
+from memctrl.factories import make_memory_env
 from memctrl.heads import MemoryHead, make_memory_actor
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
@@ -66,7 +67,8 @@ class Timed:
     flight counts), cores in use, and the mean episode length of what it yields."""
 
     def __init__(self, cfg: DictConfig, actor: object, num_workers: int) -> None:
-        factory = MemoryEnvFactory(OmegaConf.to_container(cfg, resolve=True), list(cfg.subsets), "train")
+        container = OmegaConf.to_container(cfg, resolve=True)
+        factory = MemoryEnvFactory(make_memory_env, container, list(cfg.subsets), "train")
         start = time.perf_counter()
         episodes = cfg.online.episodes_per_batch
         self.collector = make_online_collector(factory, actor, episodes_per_batch=episodes,

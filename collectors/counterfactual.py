@@ -35,12 +35,12 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from memctrl.backbones.decoding import decode_plan
-from memctrl.envs.babyai.encoder import SKILL_KINDS, parse_skill
+from memctrl.branching import BRANCHES
+from memctrl.envs.babyai.skills import SKILL_KINDS, parse_skill
 from memctrl.envs.memory_env import EMPTY_PLAN, paper_reward
 from memctrl.labels import names_object
-from memctrl.memory import MemoryBank, MemoryEntry, update_memory
+from memctrl.memory import MemoryBank, MemoryEntry, cut_to_horizon, play_memory_step
 
-BRANCHES = ("snapshot", "replay")
 # (D,) embedding -> keep probability p_t of the behaviour gate.
 KeepProbability = Callable[[torch.Tensor], float]
 
@@ -134,7 +134,7 @@ class CounterfactualCollector:
 
     Keyword Args:
         horizon: the most memory entries handed to the agent (``None``: unlimited).
-        memory_rule: tell the env what the context holds (BabyAI-EB's memory rule), as ``MemoryControlEnv`` does.
+        memory_rule: tell the env what the context holds (BabyAI-EB's memory rule; ``play_memory_step``).
         reward: keyword arguments of ``paper_reward`` (``success_weight``, ``valid_weight``, ``valid_offset``).
         branch: ``"snapshot"`` (deepcopy the env at every step) or ``"replay"`` (reset and replay the prefix).
         stop_on_rejoin: end a branch once it has rejoined the factual run.
@@ -231,8 +231,10 @@ class CounterfactualCollector:
                 keep = factual.steps[t].keep != (t == flip)
             if record is not None and self.branch == "snapshot":
                 record.snapshots.append((copy.deepcopy(env), observation, list(bank.entries), list(kept)))
-            observations = [entry.observation for entry in context] if self.memory_rule else None
-            next_observation, _, done, info = env.step(action, reasoning=response, context=observations)
+            next_observation, _, done, info, kept_now = play_memory_step(
+                env, bank, observation, action, keep, reasoning=response, memory_rule=self.memory_rule,
+                embedding=embedding,
+            )  # fmt: skip
             self.env_steps += 1
             valid = bool(info["last_action_success"])
             reward = paper_reward(float(info["task_success"]), float(valid), **self.reward)
@@ -242,10 +244,7 @@ class CounterfactualCollector:
                     Step(response, action, embedding, keep, reward, valid, window,
                          step_kind(observation, context, action, valid, instruction, first=t == 0))
                 )  # fmt: skip
-            entry = MemoryEntry(observation=observation, action=action, feedback=info["env_feedback"],
-                                step=int(observation.get("env_step", 0)), embedding=embedding,
-                                success=valid)  # as MemoryControlEnv builds it  # fmt: skip
-            if update_memory(bank, entry, keep):
+            if kept_now:
                 kept.append(t)
             ret += reward
             if flip is not None and self.stop_on_rejoin and t >= flip:
@@ -261,8 +260,8 @@ class CounterfactualCollector:
         return ret
 
     def _window(self, kept: list[int]) -> tuple[int, ...]:
-        """The steps of the entries in the agent's context window (``MemoryBank.context``'s newest ``horizon``)."""
-        return tuple(kept if self.horizon is None else kept[-self.horizon :])
+        """The steps of the entries in the agent's context window (``kept`` runs in step with the bank)."""
+        return tuple(cut_to_horizon(kept, self.horizon))
 
     def _act(self, env: Any, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry],
              factual: Episode, t: int) -> tuple[str, str, torch.Tensor]:  # fmt: skip

@@ -11,7 +11,8 @@ by those labels, cut to ``horizon``), so μ learns from the inputs it will see w
 embedding ignores the context).
 
 An expert that never fails gives almost no negatives under the paper's rule (GPT-4o succeeds ~57% of the time),
-so ``FallibleExpert`` replaces the expert's action by a uniformly random skill with probability ``p_random``.
+so ``memctrl.experts.base.FallibleExpert`` replaces the expert's action by a uniformly random skill with
+probability ``p_random``.
 
 The buffer is a ``TensorDictReplayBuffer`` on ``LazyMemmapStorage`` holding tensors only (torchrl 0.14's
 memmap storage corrupts per-row strings), with the text in a ``texts.jsonl`` side file, and torchrl's
@@ -33,42 +34,7 @@ from tqdm import tqdm
 
 from memctrl.checkpoint import CheckpointError
 from memctrl.labels import LABEL_RULES, check_rule, hindsight_labels, paper_labels
-from memctrl.memory import MemoryBank, MemoryEntry, update_memory
-
-
-class FallibleExpert:
-    """An expert that, with probability ``p_random`` per step, takes a uniformly random skill instead.
-
-    Args:
-        expert: anything with ``reset(env)``, ``act(env) -> str`` and ``update(info)``.
-
-    Keyword Args:
-        p_random: chance of a random skill per step.
-        seed: seeds the failures.
-    """
-
-    def __init__(self, expert: Any, *, p_random: float = 0.0, seed: int = 0) -> None:
-        if not 0.0 <= p_random <= 1.0:
-            raise ValueError(f"p_random must lie in [0, 1], got {p_random}")
-        self.expert = expert
-        self.p_random = p_random
-        self.last_response = ""
-        self._rng = np.random.default_rng(seed)
-
-    def reset(self, env: Any) -> None:
-        self.expert.reset(env)
-
-    def act(self, env: Any) -> str:
-        action = self.expert.act(env)  # always asked, so the expert's own state stays in step with the env
-        self.last_response = self.expert.last_response
-        if self._rng.random() < self.p_random:
-            skills = list(env.language_skill_set)
-            self.last_response = ""  # a replaced action has no response behind it
-            return skills[int(self._rng.integers(len(skills)))]
-        return action
-
-    def update(self, info: dict[str, Any]) -> None:
-        self.expert.update(info)
+from memctrl.memory import MemoryBank, memory_entry, update_memory
 
 
 class ExpertBuffer:
@@ -237,11 +203,13 @@ def collect_expert_episodes(
         steps, done, info = [], False, {"task_success": 0.0}
         progress = 0.0
         observations: list[dict[str, Any]] = []
+        infos: list[dict[str, Any]] = []
         while not done:
             action = expert.act(env)
             observations.append(observation)
             # The raw response lets an EmbodiedBench env end the episode on an empty plan, as EB does.
             next_observation, _, done, info = env.step(action, reasoning=expert.last_response)
+            infos.append(info)
             expert.update(info)
             steps.append(
                 {
@@ -265,9 +233,8 @@ def collect_expert_episodes(
             if rule != label_rules[0] and not backbone.embeds_context:
                 embeddings[rule] += embeddings[label_rules[0]][-len(steps) :]  # the same inputs
                 continue
-            embeddings[rule] += _embed_with_context(
-                backbone, observations, steps, instruction, labels[rule], horizon, list(env.language_skill_set)
-            )
+            embeddings[rule] += _embed_with_context(backbone, observations, steps, infos, instruction, labels[rule],
+                                                    horizon, list(env.language_skill_set))  # fmt: skip
         for t, step in enumerate(steps):
             rows.append(
                 {
@@ -317,18 +284,20 @@ def _embed_with_context(
     backbone: Any,
     observations: list[dict[str, Any]],
     steps: list[dict[str, Any]],
+    infos: list[dict[str, Any]],
     instruction: str,
     labels: list[float],
     horizon: int | None,
     action_names: list[str],
 ) -> list[torch.Tensor]:
-    """The student's ``(D,)`` embedding of each step, given the context a memory fed by ``labels`` holds then."""
+    """The student's ``(D,)`` embedding of each step, given the context a memory fed by ``labels`` holds then.
+
+    The episode is replayed from its record (``infos``: the env's answers), so each step's entry is built and
+    kept as ``memctrl.memory.play_memory_step`` would, without the env."""
     bank, out = MemoryBank(horizon), []
-    for observation, step, label in zip(observations, steps, labels, strict=True):
+    for observation, step, info, label in zip(observations, steps, infos, labels, strict=True):
         with torch.no_grad():
             out.append(backbone.embed(observation, instruction, bank.context(), step["action"],
                                       action_names=action_names).float())  # fmt: skip
-        entry = MemoryEntry(observation=observation, action=step["action"], feedback=step["feedback"],
-                            step=int(observation.get("env_step", 0)), success=step["valid"])  # fmt: skip
-        update_memory(bank, entry, label > 0.5)
+        update_memory(bank, memory_entry(observation, step["action"], info), label > 0.5)
     return out

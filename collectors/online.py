@@ -11,6 +11,7 @@ in torchrl 0.14). ``backend: ray`` hands the same factory to torchrl's ``RayColl
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -26,6 +27,9 @@ class MemoryEnvFactory:
     """A picklable ``MemoryControlEnv`` builder, so worker processes build their own env and agent.
 
     Attributes:
+        build: the builder the caller hands in, a module-level function (so it pickles by reference) called as
+            ``build(cfg, eval_set=, split=, text_observation=, seed=, group_size=)``; the pipeline passes
+            ``memctrl.factories.make_memory_env``.
         cfg: the run's config as a plain container (``OmegaConf.to_container(cfg, resolve=True)``).
         eval_set: the subsets spread over the env's sub-episodes.
         split: ``"train"`` or ``"eval"``.
@@ -33,6 +37,7 @@ class MemoryEnvFactory:
         group_size: rollouts per episode (``MemoryControlEnv``'s argument).
     """
 
+    build: Callable[..., Any]
     cfg: dict
     eval_set: list[str]
     split: str = "train"
@@ -40,11 +45,8 @@ class MemoryEnvFactory:
     group_size: int = 1
 
     def __call__(self, seed: int = 0) -> Any:
-        from memctrl.factories import make_memory_env
-
-        return make_memory_env(OmegaConf.create(self.cfg), eval_set=self.eval_set, split=self.split,
-                               text_observation=self.text_observation, seed=seed,
-                               group_size=self.group_size)  # fmt: skip
+        return self.build(OmegaConf.create(self.cfg), eval_set=self.eval_set, split=self.split,
+                          text_observation=self.text_observation, seed=seed, group_size=self.group_size)  # fmt: skip
 
 
 def make_online_collector(

@@ -6,6 +6,7 @@ from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from memctrl.branching import BRANCHES
 from memctrl.errors import ConfigError
 from memctrl.factories import BACKBONE_KINDS, ENV_KINDS, EXPERT_KINDS
 from memctrl.labels import LABEL_RULES
@@ -13,7 +14,6 @@ from memctrl.methods import METHODS, ONLINE_ALGORITHMS, available_methods, check
 from memctrl.stages import STAGES, offline_heads, pipeline_stages, stage_heads, trains_own_agent
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "")
-BRANCHES = ("snapshot", "replay")  # collectors.counterfactual.BRANCHES (not imported: it loads BabyAI-EB)
 WEIGHTINGS = ("priority", "loss")
 
 

@@ -31,8 +31,8 @@ from tqdm import tqdm
 
 from memctrl.backbones.base import Backbone
 from memctrl.checkpoint import CheckpointError, atomic_write_text, file_digest
+from memctrl.envs.eb_results import summarize_results, write_episode_result
 from memctrl.envs.memory_env import MemoryControlEnv
-from memctrl.experts.results import summarize_results, write_episode_result
 from memctrl.factories import log_metrics, make_backbone, make_memory_env, make_method_gate
 from memctrl.gates import rate_after_first
 from memctrl.methods import METHODS, evaluation_order

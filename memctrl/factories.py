@@ -127,7 +127,7 @@ def make_expert(cfg: DictConfig, run: RunDir, *, seed: int) -> Any:
     """The labelling expert of ``expert.kind``, failing at ``expert.p_random`` (seeded by ``seed``); an API expert
     caches its answers in ``expert.cache_dir`` or else the run's ``expert/cache``, and counts its HTTP requests
     against one budget per run in ``expert/requests.json``."""
-    from collectors.expert import FallibleExpert
+    from memctrl.experts.base import FallibleExpert
 
     expert = cfg.expert
     if expert.kind == "oracle":

@@ -176,8 +176,8 @@ def run_reinforce(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any) -> M
     exact = cfg.collector.num_workers <= 1 and cfg.collector.backend == "local"
     seed = cfg.seed + (0 if exact else first)
     if not exact:
-        env = MemoryEnvFactory(OmegaConf.to_container(cfg, resolve=True), list(cfg.subsets), "train",
-                               text_observation=cfg.collector.text_observation,
+        env = MemoryEnvFactory(make_memory_env, OmegaConf.to_container(cfg, resolve=True), list(cfg.subsets),
+                               "train", text_observation=cfg.collector.text_observation,
                                group_size=cfg.online.group_size)  # fmt: skip
     else:
         env = make_memory_env(cfg, backbone=backbone, eval_set=list(cfg.subsets), split="train",

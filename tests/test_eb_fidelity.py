@@ -19,6 +19,7 @@ from hydra.version import getbase
 from packaging.version import Version
 
 from memctrl.envs import embodiedbench
+from memctrl.envs.eb_results import episode_result, summarize_results, write_episode_result
 from memctrl.envs.embodiedbench import (
     EBAlfredAdapter,
     EBHabitatAdapter,
@@ -27,7 +28,6 @@ from memctrl.envs.embodiedbench import (
     classify_unplayable,
     make_embodiedbench_env,
 )
-from memctrl.experts.results import episode_result, summarize_results, write_episode_result
 from tests import fake_embodiedbench as fake
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -347,8 +347,8 @@ def test_building_an_adapter_leaves_no_files_and_hydra_as_it_was(eb, kind):
 
 
 def test_an_empty_plan_from_the_expert_ends_the_expert_episode(eb):
-    from collectors.expert import FallibleExpert, collect_expert_episodes
-    from memctrl.experts.base import PlanningExpert
+    from collectors.expert import collect_expert_episodes
+    from memctrl.experts.base import FallibleExpert, PlanningExpert
     from tests.fakes import EchoBackbone
 
     class EmptyPlanExpert(PlanningExpert):

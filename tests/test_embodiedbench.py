@@ -17,13 +17,13 @@ from hydra import compose, initialize_config_dir
 
 from memctrl.config import validate_config
 from memctrl.envs import embodiedbench
+from memctrl.envs.eb_results import EB_RESULT_KEYS, episode_result, summarize_results, write_episode_result
 from memctrl.envs.embodiedbench import (
     EBAlfredAdapter,
     EBHabitatAdapter,
     EmbodiedBenchSetupError,
     make_embodiedbench_env,
 )
-from memctrl.experts.results import EB_RESULT_KEYS, episode_result, summarize_results, write_episode_result
 from tests import fake_embodiedbench as fake
 
 INFO_KEYS = {

@@ -5,9 +5,10 @@ import json
 import pytest
 import torch
 
-from collectors.expert import ExpertBuffer, FallibleExpert, collect_expert_episodes
+from collectors.expert import ExpertBuffer, collect_expert_episodes
 from memctrl.checkpoint import CheckpointError
 from memctrl.envs.babyai import BabyAIEBEnv
+from memctrl.experts.base import FallibleExpert
 from memctrl.labels import check_rule, hindsight_labels, paper_labels
 from tests.fakes import CountingEnv, EchoBackbone
 

@@ -84,3 +84,11 @@ def test_the_layers_import_downwards_only():
 def test_the_cycle_finder_finds_a_cycle():
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_training_draws_its_plots_without_a_command_line():
+    graph = import_graph()
+    assert "memctrl.plots" in graph["memctrl.policy_iteration"]
+    importers = sorted(module for module, edges in graph.items() if "memctrl.visualize" in edges)
+    assert importers == [], importers  # memctrl.visualize is a command line: nothing imports it
+    assert not graph["memctrl.plots"] & {"memctrl.visualize", "memctrl.filmstrip", "memctrl.factories"}

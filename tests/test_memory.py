@@ -2,7 +2,8 @@ from __future__ import annotations
 
 import pytest
 
-from memctrl.memory import MemoryBank, MemoryEntry, update_memory
+from memctrl.memory import MemoryBank, MemoryEntry, play_memory_step, update_memory
+from tests.fakes import CountingEnv
 
 
 def _entry(step: int) -> MemoryEntry:
@@ -36,3 +37,32 @@ def test_unlimited_horizon_hands_everything():
 def test_bad_horizon_is_rejected(horizon):
     with pytest.raises(ValueError, match="positive int or None"):
         MemoryBank(horizon=horizon)
+
+
+def test_a_memory_step_tells_the_env_the_context_then_keeps_by_b():
+    """``play_memory_step``: the env is told the context window the agent acted on (the newest ``horizon`` kept
+    entries), the entry carries the env's answer, and b decides whether it joins C."""
+    env, bank = CountingEnv(), MemoryBank(horizon=1)
+    observation = env.reset(episode_index=2)  # 5 steps
+    for keep in (True, False, True):
+        observation, _, done, _, kept = play_memory_step(env, bank, observation, "turn left", keep)
+        assert kept is keep and not done
+    assert [o["env_step"] for o in env.contexts[-1]] == [0]  # the window at step 2 held step 0's entry
+    assert [(e.step, e.feedback, e.success) for e in bank] == [(0, "Last action executed successfully.", True),
+                                                             (2, "Last action executed successfully.", True)]  # fmt: skip
+    play_memory_step(env, bank, observation, "fly", True, memory_rule=False)
+    assert env.contexts[-1] is None and bank.entries[-1].success is False
+
+
+def test_a_keep_gate_decides_after_the_step_from_its_entry_and_the_context():
+    env, bank, seen = CountingEnv(), MemoryBank(), []
+
+    def gate(entry: MemoryEntry, context: list[MemoryEntry]) -> bool:
+        seen.append((entry.step, entry.success, len(context)))
+        return entry.success
+
+    observation = env.reset(episode_index=2)
+    for action in ("turn left", "fly", "turn right"):
+        observation = play_memory_step(env, bank, observation, action, gate).observation
+    assert seen == [(0, True, 0), (1, False, 1), (2, True, 1)]
+    assert [e.action for e in bank] == ["turn left", "turn right"]

@@ -13,6 +13,7 @@ from tensordict import TensorDictBase
 
 from collectors.online import MAX_EPISODE_STEPS, MemoryEnvFactory, make_online_collector, shutdown_collector
 from memctrl.envs.memory_env import paper_reward
+from memctrl.factories import make_memory_env
 from memctrl.heads import MemoryHead, make_memory_actor
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
@@ -29,7 +30,8 @@ def toy_cfg():
 
 
 def make_factory(cfg) -> MemoryEnvFactory:
-    return MemoryEnvFactory(OmegaConf.to_container(cfg, resolve=True), list(cfg.subsets), "train")
+    container = OmegaConf.to_container(cfg, resolve=True)
+    return MemoryEnvFactory(make_memory_env, container, list(cfg.subsets), "train")
 
 
 def make_head(cfg) -> MemoryHead:

@@ -112,7 +112,8 @@ def test_encoder_reads_the_context_like_a_prompt_final_hidden_state(env):
 
 
 def test_encoder_reads_the_proposed_action(env):
-    from memctrl.envs.babyai.encoder import N_ACTION_FEATURES, SKILL_KINDS, parse_skill
+    from memctrl.envs.babyai.encoder import N_ACTION_FEATURES
+    from memctrl.envs.babyai.skills import SKILL_KINDS, parse_skill
     from memctrl.memory import MemoryEntry
 
     enc = ObservationEncoder()

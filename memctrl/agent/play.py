@@ -80,7 +80,7 @@ def teacher_agreement(
     """
     from memctrl.agent.teacher import demonstrations
     from memctrl.backbones.decoding import decode_plan
-    from memctrl.envs.babyai.encoder import parse_skill
+    from memctrl.envs.babyai.skills import parse_skill
 
     rates, rng = {}, np.random.default_rng(seed)
     counts, hits, same_skill = {}, {}, 0

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from memctrl.envs.babyai.planner_policy import ContextPlanner, PlannerConfig
-from memctrl.memory import MemoryBank, MemoryEntry, update_memory
+from memctrl.memory import KeepGate, MemoryBank, MemoryEntry, play_memory_step
 
 # complete: keep every step; none: keep nothing; random: keep each step with a rate drawn per episode;
 # rule: keep the first step, any view showing an object the context does not, and every go-through or put-down.
@@ -57,16 +57,20 @@ def rule_keep(entry: MemoryEntry, context: Sequence[MemoryEntry]) -> bool:
     return any(o["name"] not in remembered for o in entry.observation["objects"])
 
 
-def keep(
-    policy: str, rate: float, entry: MemoryEntry, context: Sequence[MemoryEntry], rng: np.random.Generator
-) -> bool:
-    if policy == "complete":
-        return True
-    if policy == "none":
-        return False
-    if policy == "random":
-        return bool(rng.random() < rate)
-    return rule_keep(entry, context)
+def memory_gate(policy: str, rate: float, rng: np.random.Generator) -> KeepGate:
+    """The keep decision b of memory policy ``policy`` (``rate``: its keep rate when ``"random"``, drawn from
+    ``rng``), from the step's entry and the context the agent had."""
+
+    def gate(entry: MemoryEntry, context: Sequence[MemoryEntry]) -> bool:
+        if policy == "complete":
+            return True
+        if policy == "none":
+            return False
+        if policy == "random":
+            return bool(rng.random() < rate)
+        return rule_keep(entry, context)
+
+    return gate
 
 
 def demonstrations(
@@ -100,7 +104,7 @@ def demonstrations(
     )
     observation, done = env.reset(episode_index), False
     instruction, names = env.episode_language_instruction, list(env.language_skill_set)
-    bank, out = MemoryBank(horizon), []
+    bank, out, gate = MemoryBank(horizon), [], memory_gate(policy, rate, rng)
     while not done:
         context = bank.context()
         action = teacher.act(observation, instruction, context, names)["executable_plan"][0]["action_name"]
@@ -109,11 +113,5 @@ def demonstrations(
             executed = actor(observation, instruction, context, names)
         else:
             executed = str(rng.choice(names)) if rng.random() < action_noise else action
-        next_observation, _, done, info = env.step(executed, context=[e.observation for e in context])
-        entry = MemoryEntry(
-            observation, executed, info["env_feedback"], step=int(observation["env_step"]),
-            success=bool(info["last_action_success"]),
-        )  # fmt: skip
-        update_memory(bank, entry, keep(policy, rate, entry, context, rng))
-        observation = next_observation
+        observation, _, done, _, _ = play_memory_step(env, bank, observation, executed, gate)
     return out

@@ -37,7 +37,7 @@ EmbodiedBench; ``context`` is ignored (EmbodiedBench has no memory rule).
 
 Neither simulator was run while writing this module; it is tested against a double of EmbodiedBench's contract
 (``tests/fake_embodiedbench.py``). docs/embodiedbench.md lists what matches EmbodiedBench (each with the file it
-was checked against) and what differs on purpose. Result files: ``memctrl.experts.results``.
+was checked against) and what differs on purpose. Result files: ``memctrl.envs.eb_results``.
 
 Examples:
     >>> env = make_embodiedbench_env("eb_habitat", eval_set="spatial")  # doctest: +SKIP

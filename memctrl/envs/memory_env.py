@@ -7,8 +7,8 @@ b ∈ {0, 1}. Inside ``_step``, for every sub-episode:
 1. the agent's response to O_c under the context c = F(C, I) (computed when O_c arrived) is decoded by action
    name into a; an empty or unreadable plan is handed to the env as ``EMPTY_PLAN``, with the raw response as
    ``reasoning`` (EmbodiedBench adapters end the episode on an empty plan, as EmbodiedBench does);
-2. the embodied env executes a, told what the context holds (BabyAI-EB's memory rule);
-3. ``update_memory`` applies C' = C ∪ {(O_c, a)} iff b = 1;
+2. ``play_memory_step``: the embodied env executes a, told what the context holds (BabyAI-EB's memory rule), and
+   ``update_memory`` applies C' = C ∪ {(O_c, a)} iff b = 1;
 4. the reward is ``paper_reward``: R = w_r · r + w_v · 1[a valid] (the paper's R = r + 1[a ∈ A]).
 
 Then one batched ``act_and_embed`` over the still-running sub-episodes gives the next observations' responses and
@@ -34,7 +34,7 @@ from torchrl.envs import EnvBase
 from memctrl.backbones.base import Backbone
 from memctrl.backbones.decoding import decode_plan
 from memctrl.gates import keep_rule
-from memctrl.memory import MemoryBank, MemoryEntry, update_memory
+from memctrl.memory import MemoryBank, play_memory_step
 
 EMPTY_PLAN = ""  # handed to the embodied env when no valid action was decoded; the env says what it costs
 
@@ -198,24 +198,14 @@ class MemoryControlEnv(EnvBase):
         reward, done = [0.0] * batch, [False] * batch
         running = []
         for k in range(batch):
-            env, bank, observation = self.envs[k], self.banks[k], self._observations[k]
-            action = self._actions[k]
-            context = [entry.observation for entry in bank.context()] if self.memory_rule else None
-            next_observation, env_reward, env_done, info = env.step(
-                action, reasoning=self._responses[k], context=context
-            )
+            next_observation, env_reward, env_done, info, kept = play_memory_step(
+                self.envs[k], self.banks[k], self._observations[k], self._actions[k], keep[k],
+                reasoning=self._responses[k], memory_rule=self.memory_rule, embedding=self._embedding[k].clone(),
+            )  # fmt: skip
             elapsed = time.perf_counter() - self._started[k]
             self._infos[k].append({"episode_elapsed_seconds": elapsed, **info, "reward": float(env_reward)})
             valid = float(info["last_action_success"])
-            entry = MemoryEntry(
-                observation=observation,
-                action=action,
-                feedback=info["env_feedback"],
-                step=int(observation.get("env_step", 0)),
-                embedding=self._embedding[k].clone(),
-                success=bool(valid),
-            )
-            if update_memory(bank, entry, keep[k]):
+            if kept:
                 self._kept_units[k] = torch.cat([self._kept_units[k], self._unit[k][None]])
             success = float(info["task_success"])
             reward[k] = paper_reward(

@@ -9,6 +9,9 @@ the paper relies on (56.3% EB-ALFRED, 59.0% EB-Habitat): one planner call yields
 action per ``act``; the expert replans when the plan runs out or an action fails. Unlike EmbodiedBench it also
 writes invalid plans into the history it prompts with, so a rerun of an unreadable answer is a new prompt (with a
 cached, temperature-0 answer the same prompt would only repeat the same mistake).
+
+An expert that never fails gives almost no negatives under the paper's label rule, so ``FallibleExpert`` wraps any
+expert and takes a uniformly random skill instead with probability ``p_random``.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
 
 from memctrl.backbones.decoding import decode_plan
 from memctrl.memory import MemoryEntry
@@ -107,3 +112,38 @@ class PlanningExpert:
         )
         if not success:  # EmbodiedBench's evaluator: replan after the first failed action
             self._plan.clear()
+
+
+class FallibleExpert:
+    """An expert that, with probability ``p_random`` per step, takes a uniformly random skill instead.
+
+    Args:
+        expert: anything with ``reset(env)``, ``act(env) -> str`` and ``update(info)``.
+
+    Keyword Args:
+        p_random: chance of a random skill per step.
+        seed: seeds the failures.
+    """
+
+    def __init__(self, expert: Any, *, p_random: float = 0.0, seed: int = 0) -> None:
+        if not 0.0 <= p_random <= 1.0:
+            raise ValueError(f"p_random must lie in [0, 1], got {p_random}")
+        self.expert = expert
+        self.p_random = p_random
+        self.last_response = ""
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, env: Any) -> None:
+        self.expert.reset(env)
+
+    def act(self, env: Any) -> str:
+        action = self.expert.act(env)  # always asked, so the expert's own state stays in step with the env
+        self.last_response = self.expert.last_response
+        if self._rng.random() < self.p_random:
+            skills = list(env.language_skill_set)
+            self.last_response = ""  # a replaced action has no response behind it
+            return skills[int(self._rng.integers(len(skills)))]
+        return action
+
+    def update(self, info: dict[str, Any]) -> None:
+        self.expert.update(info)

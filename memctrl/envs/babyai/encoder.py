@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from memctrl.envs.babyai.skills import SKILL_KINDS, parse_skill
+
 COLORS = ("blue", "green", "grey", "purple", "red", "yellow")  # minigrid.core.constants.COLOR_NAMES
 TYPES = ("ball", "box", "key", "door")
 DOOR_STATES = ("open", "closed", "locked")
@@ -36,8 +38,6 @@ N_GRID_TYPES = 11  # minigrid.core.constants.OBJECT_TO_IDX
 HASH_BUCKETS = 64
 _PAIR = re.compile(r"\b(" + "|".join(COLORS) + r") (" + "|".join(TYPES) + r")s?\b")
 _WORD = re.compile(r"[a-z]+")
-SKILL_KINDS = ("navigate to", "pick up", "put down", "open", "turn left", "turn right", "go through")
-_SKILL = re.compile(r"^(" + "|".join(SKILL_KINDS) + r")(?: the (\w+ \w+)| the object in hand)?$")
 N_CONTEXT_FEATURES = 24 + 24 + 1 + 1
 N_ACTION_FEATURES = len(SKILL_KINDS) + 1 + 3
 N_FEATURES = (
@@ -49,14 +49,6 @@ FULL_CONTEXT = 8  # entries at which the fullness feature saturates
 
 def _pair_index(color: str, kind: str) -> int:
     return COLORS.index(color) * len(TYPES) + TYPES.index(kind)
-
-
-def parse_skill(action: str | None) -> tuple[str | None, str | None]:
-    """``(kind, target)`` of a BabyAI-EB skill name (``"go through the red door"`` → ``("go through", "red
-    door")``, ``"put down the object in hand"`` → ``("put down", None)``); ``(None, None)`` for no action or any
-    other text."""
-    match = _SKILL.match(action or "")
-    return (match.group(1), match.group(2)) if match else (None, None)
 
 
 def _hash_bag(text: str) -> np.ndarray:

@@ -65,9 +65,16 @@ from minigrid.core.roomgrid import RoomGrid
 from minigrid.envs.babyai.core.roomgrid_level import RoomGridLevel
 from PIL import Image
 
-from memctrl.envs.babyai.encoder import parse_skill
-from memctrl.envs.babyai.skills import PICKABLE, SkillError, SkillPlanner, manhattan, visible_positions
-from memctrl.envs.babyai.tasks import OBJECT_TYPES, Task
+from memctrl.envs.babyai.instructions import OBJECT_TYPES
+from memctrl.envs.babyai.skills import (
+    PICKABLE,
+    SkillError,
+    SkillPlanner,
+    manhattan,
+    parse_skill,
+    visible_positions,
+)
+from memctrl.envs.babyai.tasks import Task
 from memctrl.envs.babyai.worlds import Reject, generate
 
 SUBSETS = ("base", "common_sense", "complex_instruction", "spatial", "long_horizon")

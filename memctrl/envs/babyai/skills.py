@@ -1,4 +1,6 @@
-"""BabyAI-EB's skills as BabyAI low-level actions, and the geometry they need (view, BFS over the true map).
+"""BabyAI-EB's skills: their grammar, their plans as BabyAI low-level actions, and the geometry those need.
+
+A skill name is a kind from ``SKILL_KINDS`` and, for most kinds, the object it names (``parse_skill``).
 
 Every skill is planned here without touching the world (a list of ``minigrid`` ``Actions``, or a
 ``SkillError`` whose message becomes the env feedback), then executed step by step by the env so that BabyAI's
@@ -8,6 +10,7 @@ memory rule (what the agent may navigate to) is the env's business, not this mod
 
 from __future__ import annotations
 
+import re
 from collections import deque
 from collections.abc import Callable
 
@@ -16,7 +19,17 @@ from minigrid.core.constants import DIR_TO_VEC
 from minigrid.core.world_object import WorldObj
 
 PICKABLE = ("ball", "box", "key")
+SKILL_KINDS = ("navigate to", "pick up", "put down", "open", "turn left", "turn right", "go through")
+_SKILL = re.compile(r"^(" + "|".join(SKILL_KINDS) + r")(?: the (\w+ \w+)| the object in hand)?$")
 _DIRS = [tuple(int(c) for c in v) for v in DIR_TO_VEC]  # minigrid order: 0 east, 1 south, 2 west, 3 north
+
+
+def parse_skill(action: str | None) -> tuple[str | None, str | None]:
+    """``(kind, target)`` of a BabyAI-EB skill name (``"go through the red door"`` → ``("go through", "red
+    door")``, ``"put down the object in hand"`` → ``("put down", None)``); ``(None, None)`` for no action or any
+    other text."""
+    match = _SKILL.match(action or "")
+    return (match.group(1), match.group(2)) if match else (None, None)
 
 
 class SkillError(Exception):
