@@ -17,6 +17,7 @@ from memctrl.agent.pretrain import AGENT_DIR, SUMMARY, WORK_DIR
 from memctrl.agent.teacher import MEMORY_POLICIES, demonstrations, rule_keep
 from memctrl.agent.tokenizer import SPECIAL_TOKENS, build_tokenizer
 from memctrl.backbones import prompts
+from memctrl.backbones.compact_prompts import compact_answer
 from memctrl.backbones.decoding import decode_plan
 from memctrl.backbones.hf import HFBackbone
 from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
@@ -242,7 +243,7 @@ def test_training_prompts_are_the_ones_hfbackbone_sends(agent, toy_run):
     )
     batch = data.encode(AutoProcessor.from_pretrained(toy_run / AGENT_DIR), [demo], toy_config())
     sent = agent._encode(
-        [prompts.action_messages(observation, demo.instruction, context, demo.action_names, style="compact")]
+        [prompts.action_messages(observation, demo.instruction, context, demo.action_names, style=toy_config().prompt)]
     )
     prompt_len = sent["input_ids"].shape[1]
     assert torch.equal(batch["input_ids"][0, :prompt_len], sent["input_ids"][0])
@@ -335,7 +336,7 @@ def test_one_prefill_per_step_on_the_trained_agent(toy_run, span):
         [context, []],
         [env.language_skill_set] * 2,
     )
-    chats = [prompts.action_messages(*row, style="compact") for row in zip(*args, strict=True)]
+    chats = [prompts.action_messages(*row, style=toy_config().prompt) for row in zip(*args, strict=True)]
     prompt_len = backbone._encode(chats)["input_ids"].shape[1]
     text_calls = CallCounter(backbone.model.model.language_model)
     vision_calls = CallCounter(backbone.model.model.vision_tower)
@@ -354,7 +355,7 @@ def test_teacher_agreement_splits_by_the_teachers_skill():
 
     class TurnLeft:
         def act_and_embed(self, observations, instructions, contexts, action_names):
-            return [prompts.compact_answer("turn left")] * len(observations), torch.zeros(len(observations), 4)
+            return [compact_answer("turn left")] * len(observations), torch.zeros(len(observations), 4)
 
     rates = teacher_agreement(TurnLeft(), split="val", episodes=1, horizon=8, resolution=56)
     by_skill = rates["by_skill"]
@@ -363,3 +364,15 @@ def test_teacher_agreement_splits_by_the_teachers_skill():
     assert rates["right_skill"] == pytest.approx(by_skill["turn left"]["share"])
     assert sum(v["share"] for v in by_skill.values()) == pytest.approx(1.0)
     assert 0.0 < by_skill["turn left"]["share"] < 1.0 and set(SUBSETS) <= set(rates)
+
+
+def test_a_warm_restart_starts_from_the_trained_agents_vocabulary_and_weights(toy_run, tmp_path):
+    """``pretrain.init_from``: another schedule on a trained agent. At lr 0 its weights stay the source's."""
+    from safetensors.torch import load_file
+
+    source = toy_run / AGENT_DIR
+    warm = pretrain(toy_config(steps=2, lr=0.0, min_lr=0.0, init_from=str(source)), tmp_path, seed=1, progress=False)
+    assert (warm / "tokenizer.json").read_text() == (source / "tokenizer.json").read_text()
+    before, after = load_file(source / "model.safetensors"), load_file(warm / "model.safetensors")
+    assert before.keys() == after.keys() and all(torch.equal(before[k], after[k]) for k in before)
+    assert json.loads((warm / "pretrain.json").read_text())["init_from"] == str(source)

@@ -34,6 +34,8 @@ dagger_share: 0.0                     # DAgger: share of episodes the agent itse
                                       # (0.0 = plain behaviour cloning)
 dagger_start: 0.5                     # fraction of the budget (steps or time) spent before DAgger episodes begin
 vocab_episodes: 100                   # train episodes per subset whose prompts the vocabulary is collected from
+init_from: null                       # a trained agent directory to start from (its vocabulary and weights, a new
+                                      # optimizer and schedule: a warm restart); null = from scratch
 
 model:
   patch_size: 8                       # px per view tile and image patch

@@ -84,12 +84,22 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
     hf_logging.disable_progress_bar()
     torch.set_num_threads(cfg.torch_threads)
     processor_dir, checkpoint = work / "processor", work / "checkpoint.pt"
+    start_from = Path(cfg.init_from) if cfg.get("init_from") else None
     if not (processor_dir / "tokenizer.json").is_file():
-        tokenizer = build_tokenizer(data.corpus(cfg, seed))
-        _, processor = build_agent(tokenizer, cfg.model, seed=seed)
+        if start_from is not None:  # the trained agent's own vocabulary
+            processor = AutoProcessor.from_pretrained(start_from)
+        else:
+            tokenizer = build_tokenizer(data.corpus(cfg, seed))
+            _, processor = build_agent(tokenizer, cfg.model, seed=seed)
         _save_dir(processor, processor_dir)
     processor = AutoProcessor.from_pretrained(processor_dir)
     model, _ = build_agent(processor.tokenizer, cfg.model, seed=seed)
+    if start_from is not None and not checkpoint.is_file():
+        # Another schedule on a trained agent (a warm restart): its weights, a fresh optimizer and schedule.
+        from transformers import AutoModelForImageTextToText
+
+        model.load_state_dict(AutoModelForImageTextToText.from_pretrained(start_from).state_dict())
+        print(f"[pretrain] starting from the weights of {start_from}")
     model.config._attn_implementation = "sdpa"
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay
@@ -152,6 +162,8 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         "val_history": history,
         "dagger_from_step": dagger_from,  # the first step whose chunk the agent played (None: no DAgger this run)
         "backbone": agent_backbone_kwargs(cfg),
+        "init_from": str(start_from) if start_from is not None else None,
+        "torch_threads": cfg.torch_threads,
     }
     staging = output_dir / f".{AGENT_DIR}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
