@@ -8,13 +8,19 @@ import torch
 from test_hf_backbone import batch
 from tiny_models import KINDS, tiny_model_dir
 from transformers.integrations.sdpa_attention import sdpa_attention_forward
-from transformers.masking_utils import causal_mask_function, sdpa_mask
+from transformers.masking_utils import (
+    causal_mask_function,
+    or_masks,
+    sdpa_mask,
+    sliding_window_causal_mask_function,
+)
 
 from memctrl.backbones import attention
 from memctrl.backbones.hf import HFBackbone
 
 PADS = [0, 3, 7]
 LENGTH = 12
+CACHED = 5  # a reused prefix's positions: row 2's pads run past them, so its first new query is a pad
 
 
 class Attention(torch.nn.Module):
@@ -26,73 +32,101 @@ class Attention(torch.nn.Module):
         self.is_causal = True
 
 
-def left_padded_mask(pads: list[int], length: int) -> torch.Tensor:
-    """The ``(B, 1, L, L)`` mask transformers builds for left-padded causal prompts."""
-    padding = torch.arange(length)[None, :] >= torch.tensor(pads)[:, None]
-    return sdpa_mask(
-        batch_size=len(pads), q_length=length, kv_length=length, mask_function=causal_mask_function,
-        attention_mask=padding, allow_is_causal_skip=False,
+def padding(pads: list[int], length: int = LENGTH) -> torch.Tensor:
+    """The ``(B, L)`` 2-D attention mask of left-padded prompts."""
+    return torch.arange(length)[None, :] >= torch.tensor(pads)[:, None]
+
+
+def masks(cached: int, **kwargs) -> tuple[torch.Tensor | attention.LeftPadded | None, torch.Tensor]:
+    """``unpadded_mask`` and the ``(B, 1, Q, L)`` mask transformers builds, for the last ``L - cached`` queries."""
+    args = dict(
+        batch_size=len(PADS), q_length=LENGTH - cached, kv_length=LENGTH, q_offset=cached,
+        mask_function=causal_mask_function, attention_mask=padding(PADS),
     )  # fmt: skip
+    args.update(kwargs)
+    return attention.unpadded_mask(**args), sdpa_mask(**args, allow_is_causal_skip=False)
 
 
-def qkv(groups: int, heads: int = 4, dim: int = 8) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def qkv(groups: int, cached: int = 0, heads: int = 4, dim: int = 8) -> tuple[torch.Tensor, ...]:
     generator = torch.Generator().manual_seed(0)
     shape = (len(PADS), heads // groups, LENGTH, dim)
-    query = torch.randn(len(PADS), heads, LENGTH, dim, generator=generator)
+    query = torch.randn(len(PADS), heads, LENGTH - cached, dim, generator=generator)
     return query, torch.randn(shape, generator=generator), torch.randn(shape, generator=generator)
 
 
-def test_recognises_left_padding_and_nothing_else():
-    mask = left_padded_mask(PADS, LENGTH)
-    assert attention.causal_left_padding(mask) == PADS
-    bidirectional = mask.clone()
-    bidirectional[:, :, 8, 9] = True  # one query sees a later key (Gemma-3's image blocks look like this)
-    assert attention.causal_left_padding(bidirectional) is None
-    windowed = mask.clone()
-    windowed[:, :, -1, -6] = False  # a sliding window drops an old key
-    assert attention.causal_left_padding(windowed) is None
-    assert attention.causal_left_padding(mask[:, :, -1:, :]) is None  # a decode step: one query
+@pytest.mark.parametrize("cached", [0, CACHED])
+def test_recognises_left_padding_from_the_2d_mask_and_nothing_else(cached):
+    mask, expected = masks(cached)
+    assert isinstance(mask, attention.LeftPadded) and mask.pads == PADS and mask.q_offset == cached
+    assert torch.equal(mask.materialize(), expected)
+    holes = padding(PADS)
+    holes[0, 4] = False  # a pad inside a row's text
+    for other in (
+        dict(attention_mask=holes),
+        dict(mask_function=sliding_window_causal_mask_function(4)),
+        dict(mask_function=or_masks(causal_mask_function, lambda b, h, q, kv: kv == LENGTH - 1)),  # Gemma-3-like
+        dict(q_length=1, q_offset=LENGTH - 1),  # a decode step: one query
+    ):
+        got, expected = masks(cached, **other)
+        assert torch.equal(got, expected)
+    assert masks(0, attention_mask=padding([0, 0, 0]))[0] is None  # no padding: sdpa's is_causal, as sdpa_mask
+    unpadded, expected = masks(CACHED, attention_mask=None)  # one prompt: transformers passes no 2-D mask
+    assert unpadded.pads == [0, 0, 0] and torch.equal(unpadded.materialize(), expected)
 
 
+@pytest.mark.parametrize("cached", [0, CACHED])
 @pytest.mark.parametrize("groups", [1, 2])
-def test_matches_transformers_sdpa_on_real_tokens(groups):
+def test_matches_transformers_sdpa_on_real_tokens(groups, cached):
     module = Attention(groups)
-    query, key, value = qkv(groups)
-    mask = left_padded_mask(PADS, LENGTH)
-    expected, _ = sdpa_attention_forward(module, query, key, value, mask)
+    query, key, value = qkv(groups, cached)
+    mask, full = masks(cached)
+    expected, _ = sdpa_attention_forward(module, query, key, value, full)
     got, _ = attention.sdpa_unpadded_forward(module, query, key, value, mask)
-    assert got.shape == expected.shape == (len(PADS), LENGTH, 4, 8)
+    assert got.shape == expected.shape == (len(PADS), LENGTH - cached, 4, 8)
     for row, pad in enumerate(PADS):
-        torch.testing.assert_close(got[row, pad:], expected[row, pad:])
+        first = max(0, pad - cached)  # the row's first real query
+        torch.testing.assert_close(got[row, first:], expected[row, first:])
+        assert not got[row, :first].any()  # pad queries: zeros
 
 
-def test_other_masks_go_to_transformers_sdpa_unchanged():
+def test_other_masks_and_calls_go_to_transformers_sdpa_unchanged():
     module = Attention(1)
     query, key, value = qkv(1)
-    mask = left_padded_mask(PADS, LENGTH)
-    mask[:, :, 8, 9] = True
-    expected, _ = sdpa_attention_forward(module, query, key, value, mask)
-    got, _ = attention.sdpa_unpadded_forward(module, query, key, value, mask)
+    mask, full = masks(0)
+    full[:, :, 8, 9] = True  # a 4-D mask is passed through as it is
+    expected, _ = sdpa_attention_forward(module, query, key, value, full)
+    got, _ = attention.sdpa_unpadded_forward(module, query, key, value, full)
+    assert torch.equal(got, expected)
+    expected, _ = sdpa_attention_forward(module, query, key, value, mask.materialize(), output_attentions=True)
+    got, _ = attention.sdpa_unpadded_forward(module, query, key, value, mask, output_attentions=True)
     assert torch.equal(got, expected)
 
 
 def test_is_the_cpu_default_and_takes_the_unpadded_path(monkeypatch):
-    calls = []
-    check = attention.causal_left_padding
+    built, rows = [], []
+    build, row_attention = attention.sdpa_mask, attention._row_attention
 
-    def spy(mask: torch.Tensor) -> list[int] | None:
-        calls.append(check(mask))
-        return calls[-1]
+    def spy_mask(**kwargs):
+        mask = build(**kwargs)
+        if mask is not None:  # None: sdpa's is_causal (an unpadded prompt, or a prefix prefilled alone)
+            built.append(kwargs["q_length"])
+        return mask
 
-    monkeypatch.setattr(attention, "causal_left_padding", spy)
+    def spy_row(query, key, value, scaling):
+        rows.append((query.shape[2], key.shape[2]))
+        return row_attention(query, key, value, scaling)
+
+    monkeypatch.setattr(attention, "sdpa_mask", spy_mask)
+    monkeypatch.setattr(attention, "_row_attention", spy_row)
     backbone = HFBackbone(str(tiny_model_dir("qwen2_5_vl")), max_new_tokens=2, image_size=56, prefix_cache=False)
     assert backbone.model.config._attn_implementation == attention.NAME
     image = np.zeros((8, 8, 3), dtype=np.uint8)
     descriptions = ("a room", "a long corridor with a red ball and a grey door")  # prompts of two lengths
     observations = [{"head_rgb": image, "description": d} for d in descriptions]
     backbone.embed_batch(observations, ["go"] * 2, None, [["turn left"]] * 2)
-    # One check per forward (the layers share the mask), and it found the left padding.
-    assert len(calls) == 1 and calls[0] is not None and min(calls[0]) == 0 < max(calls[0])
+    # The prefill built no 4-D mask and ran each row on its own real tokens, of two lengths.
+    assert set(built) <= {1}  # sdpa_mask built only decode steps' masks
+    assert len({keys for _, keys in rows}) == 2 and all(queries == keys for queries, keys in rows)
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -13,7 +13,7 @@ import torch
 from test_hf_backbone import INSTRUCTION, CallCounter, batch, entry
 from tiny_models import LLAVA, SAMPLE_ACTIONS, sample_observation, tiny_model_dir
 
-from memctrl.backbones import prompts
+from memctrl.backbones import attention, prompts
 from memctrl.backbones.compact_prompts import compact_lead
 from memctrl.backbones.hf import HFBackbone
 from memctrl.backbones.prefix_cache import PrefixCache, prefix_lengths
@@ -167,3 +167,28 @@ def test_full_prompt_embedding_needs_the_action_names():
     backbone = HFBackbone(str(tiny_model_dir("qwen2_5_vl")), image_size=56)
     with pytest.raises(ValueError, match="needs action_names"):
         backbone.embed(sample_observation(), INSTRUCTION)
+
+
+@pytest.mark.parametrize("kind", ["qwen2_5_vl", LLAVA])
+def test_a_step_after_a_reused_prefix_runs_per_row_without_a_mask(kind, monkeypatch):
+    """``sdpa_unpadded`` runs the rest of each row against its cached keys (fewer queries than keys) itself,
+    building no 4-D mask for the prefill."""
+    built, rows = [], []
+    build, row_attention = attention.sdpa_mask, attention._row_attention
+
+    def spy_mask(**kwargs):
+        mask = build(**kwargs)
+        if mask is not None:  # None: sdpa's is_causal (an unpadded prompt, or a prefix prefilled alone)
+            built.append(kwargs["q_length"])
+        return mask
+
+    def spy_row(query, key, value, scaling):
+        rows.append((query.shape[2], key.shape[2]))
+        return row_attention(query, key, value, scaling)
+
+    monkeypatch.setattr(attention, "sdpa_mask", spy_mask)
+    monkeypatch.setattr(attention, "_row_attention", spy_row)
+    _, reusing = pair(kind)
+    reusing.act_and_embed(*episode_steps(3)[0])
+    assert set(built) <= {1}  # only decode steps' masks
+    assert any(queries < keys for queries, keys in rows)

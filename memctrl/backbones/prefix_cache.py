@@ -19,9 +19,9 @@ as usual, over real tokens only). The cache covers the first ``C = L - max_i len
 slots are its left pads and the first ``C - pad_i`` tokens of its prefix; the rest of its prefix (as many tokens
 as its ``rest`` is shorter than the longest) is prefilled again with the step. That costs what left padding
 costs anyway (every row computes ``max_i len(rest_i)`` positions), and no row ever attends to a pad inside its
-text. Since the uncached queries are fewer than the keys, ``sdpa_unpadded`` hands these forwards to transformers'
-SDPA (attention.py), so attention is the same as without reuse up to float rounding (tested: the same greedy
-tokens and embeddings, ``tests/test_prefix_cache.py``).
+text. ``sdpa_unpadded`` (attention.py) runs these forwards per row with no mask built: the row's cached keys
+unmasked, its new tokens causal, its pads skipped. Attention is the same as without reuse up to float rounding
+(tested: the same greedy tokens and embeddings, ``tests/test_prefix_cache.py``).
 
 Memory: an entry holds the prefix's keys and values at every layer (for a 7B model in bf16, about 57 kB a token,
 so a few hundred MB for an EB-ALFRED prefix), so the cache keeps the :data:`CAPACITY` most recently used prefixes.
