@@ -1,30 +1,30 @@
-# MemCtrl on BabyAI-EB with the neural agent it trains itself (memctrl/agent, docs/agent.md): a tiny LLaVA trained
-# by behaviour cloning first (the `agent` stage, into <output_dir>/agent), then the paper's pipeline on its hidden
-# states through HFBackbone, loaded like any checkpoint. No hand-written agent plays any episode.
+# MemCtrl on BabyAI-EB with the neural agent shipped in memctrl/agent/shipped/ (trained by MemCtrl itself, its
+# provenance beside it; docs/agent.md): the paper's pipeline on its hidden states through HFBackbone, loaded like
+# any checkpoint. No hand-written agent plays any episode, and no agent is trained.
 # python -m memctrl.train --config-name agent output_dir=D
-# python -m memctrl.train --config-name agent output_dir=D2 backbone.model=D/agent   # reuse a trained agent
-# python -m memctrl.train --config-name agent_toy output_dir=D                       # the wiring in seconds
+# python -m memctrl.train --config-name agent output_dir=D backbone.model=A    # another trained agent directory
+# python -m memctrl.train --config-name agent_scratch output_dir=D             # train the agent first, then this
+# python -m memctrl.train --config-name agent_toy output_dir=D                 # the wiring in seconds
 defaults:
   - default
-  - pretrain: default
   - override backbone: hf
   - _self_
 
 output_dir: outputs/agent
 
 backbone:
-  model: null                         # null: the agent stage trains it into <output_dir>/agent
-  prompt: ${pretrain.prompt}          # the prompt the agent was trained on (compact)
-  describe_observation: ${pretrain.describe_observation}
-  image_size: ${pretrain.image_size}  # px
-  max_new_tokens: ${pretrain.max_new_tokens}  # tokens
+  model: shipped                      # shipped: memctrl/agent/shipped; or a save_pretrained directory
+  prompt: lean                        # the options the shipped agent was trained for (its pretrain.json; tested)
+  describe_observation: true
+  image_size: 56                      # px
+  max_new_tokens: 16                  # tokens
   pooling: mean                       # μ reads the mean over the span: held out, the last token's state barely
                                       # carries the labels on this agent (benchmarks/head_probe.py, docs/agent.md)
   prefix_cache: false                 # the compact prompt's constant lead is ~30 of ~360 tokens: reuse ran
                                       # 0.87-0.95x as fast on this agent (docs/performance.md)
 
 env:
-  resolution: ${pretrain.image_size}  # px: render the views at the size the agent was trained on
+  resolution: ${backbone.image_size}  # px: render the views at the size the agent was trained on
 
 # Sized to run end to end in 45 min on 2 CPU cores, agent training included (docs/agent.md has the measured run).
 # The default's sizes (120 expert episodes per subset, 30 x 128 REINFORCE episodes, 50 eval episodes per subset)

@@ -1,7 +1,7 @@
 # The agent recipe in about a minute, for CI: a very small agent on a few demonstrations, through the real
 # save/load path, then every stage. It tests the wiring, not the quality.
 defaults:
-  - agent
+  - agent_scratch
   - override pretrain: toy
   - _self_
 

@@ -28,7 +28,8 @@ def test_the_wheel_runs_the_toy_pipeline_from_outside_the_checkout(tmp_path):
     for expected in ("configs/default.yaml", "configs/backbone/hf.yaml", "configs/env/babyai_eb.yaml",
                      "configs/expert/oracle.yaml", "configs/recipes/eb_alfred_qwen2_5_vl_7b.yaml",
                      "collectors/expert.py", "losses/bce.py", "memctrl/train.py",
-                     "memctrl/backbones/eb_prompts/eb_alfred.json"):  # fmt: skip
+                     "memctrl/backbones/eb_prompts/eb_alfred.json", "memctrl/agent/shipped/model.safetensors",
+                     "memctrl/agent/shipped/PROVENANCE.json", "memctrl/agent/shipped/tokenizer.json"):  # fmt: skip
         assert expected in names, expected
     site = tmp_path / "site"
     install = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],

@@ -1,7 +1,7 @@
 # @package pretrain
 # The recipe of the agent shipped in memctrl/agent/shipped/ (its PROVENANCE.json records the run): the default
 # recipe given 135 minutes of one CPU core instead of 18. The clock ends it (steps is only a ceiling), and the
-# cosine decay spans the 100 minutes. It resumes from <output_dir>/pretrain/checkpoint.pt when killed.
+# cosine decay spans the 135 minutes. It resumes from <output_dir>/pretrain/checkpoint.pt when killed.
 # python -m memctrl.pretrain_agent pretrain=shipped output_dir=D
 defaults:
   - default

@@ -1,0 +1,191 @@
+"""The agent shipped with MemCtrl: a trained checkpoint in ``memctrl/agent/shipped/``, installed with the package.
+
+``backbone.model: shipped`` (``configs/agent.yaml``) plays it; :func:`shipped_agent` is its directory, which
+``AutoModelForImageTextToText`` / ``AutoProcessor`` load like any hub checkpoint. Beside the weights:
+
+- ``pretrain.json``: what ``memctrl.agent.pretrain`` wrote (steps, seconds, losses, the val history, the
+  ``HFBackbone`` options it was trained for);
+- ``PROVENANCE.json``: the commit of the training code, the command and its resolved config, the seed, steps,
+  wall time, the machine and its load while training, the learning curve and the val numbers (:data:`PROVENANCE_FIELDS`);
+- ``trace.json``: the actions it takes on fixed val episodes, so a later change to the code that would make it
+  play differently fails a test (``tests/test_shipped_agent.py``).
+
+``python -m memctrl.agent.shipped --run D --commit C --command "..." [--val val.jsonl] [--load load.log]`` ships the
+agent of a finished ``memctrl.pretrain_agent`` run ``D``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from memctrl.checkpoint import atomic_write_text, load_checkpoint
+from memctrl.errors import ConfigError
+
+SHIPPED_DIR = Path(__file__).resolve().parent / "shipped"
+PROVENANCE, TRACE = "PROVENANCE.json", "trace.json"
+PROVENANCE_FIELDS = ("commit", "command", "config", "seed", "steps", "wall_time_min", "machine", "load",
+                     "learning_curve", "val", "versions")  # fmt: skip
+TRACE_EPISODES = 1  # val episodes per subset in trace.json
+TRACE_STEPS = 12  # steps per traced episode
+
+
+def shipped_agent() -> Path:
+    """The shipped agent's directory; a clear error if this copy of MemCtrl has none."""
+    if not (SHIPPED_DIR / "model.safetensors").is_file():
+        raise ConfigError(
+            f"no shipped agent in {SHIPPED_DIR} (this copy of MemCtrl was installed without it): train one with "
+            f"python -m memctrl.pretrain_agent pretrain=shipped output_dir=D and set backbone.model=D/agent"
+        )
+    return SHIPPED_DIR
+
+
+def backbone_options(agent_dir: Path) -> dict[str, Any]:
+    """The ``HFBackbone`` options an agent was trained for (its ``pretrain.json``)."""
+    return json.loads((Path(agent_dir) / "pretrain.json").read_text())["backbone"]
+
+
+def play_trace(agent_dir: Path, *, episodes: int = TRACE_EPISODES, steps: int = TRACE_STEPS) -> dict[str, list[str]]:
+    """The actions the agent takes (decoded by name; ``""`` for an unreadable answer) on the first ``steps`` steps
+    of val episodes ``0 .. episodes - 1`` of every subset, complete memory at h = 8, one thread."""
+    from memctrl.backbones.hf import HFBackbone
+
+    options = backbone_options(agent_dir)
+    backbone = HFBackbone(str(agent_dir), **options)
+    trace: dict[str, list[str]] = {}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the float sums, and so every greedy choice, as when it was recorded
+    try:
+        _play(backbone, options, episodes, steps, trace)
+    finally:
+        torch.set_num_threads(threads)
+    return trace
+
+
+def _play(backbone: Any, options: dict[str, Any], episodes: int, steps: int, trace: dict[str, list[str]]) -> None:
+    from memctrl.backbones.decoding import decode_plan
+    from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
+    from memctrl.envs.memory_env import EMPTY_PLAN
+    from memctrl.memory import MemoryBank, play_memory_step
+
+    for subset in SUBSETS:
+        env = BabyAIEBEnv(subset, split="val", resolution=options["image_size"])
+        for index in range(episodes):
+            observation, bank, actions = env.reset(index), MemoryBank(8), []
+            names = list(env.language_skill_set)
+            for _ in range(steps):
+                texts, _ = backbone.act_and_embed([observation], [env.episode_language_instruction], [bank.context()],
+                                                  [names])  # fmt: skip
+                plan = decode_plan(texts[0], names)
+                action = plan[0] if plan else EMPTY_PLAN  # unreadable: an invalid action, as MemoryControlEnv plays it
+                actions.append(action)
+                step = play_memory_step(env, bank, observation, action, True, reasoning=texts[0])
+                observation = step.observation
+                if step.done:
+                    break
+            trace[f"{subset}/{index}"] = actions
+
+
+def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = None,
+         load_log: Path | None = None, target: Path = SHIPPED_DIR) -> Path:  # fmt: skip
+    """Copy the finished agent of the pretraining run ``run_dir`` to ``target`` with its provenance and trace."""
+    from memctrl.agent.pretrain import AGENT_DIR, WORK_DIR, is_finished
+
+    run_dir = Path(run_dir)
+    agent = run_dir / AGENT_DIR
+    if not is_finished(agent):
+        raise ConfigError(f"{agent} holds no finished agent (no pretrain.json): finish its pretraining first")
+    summary = json.loads((agent / "pretrain.json").read_text())
+    state = load_checkpoint(run_dir / WORK_DIR / "checkpoint.pt", "pretrain")
+    losses = list(state["losses"])
+    every = max(1, len(losses) // 100)
+    curve = [{"step": s + every, "answer_loss": round(sum(losses[s : s + every]) / every, 4)}
+             for s in range(0, len(losses) - every + 1, every)]  # fmt: skip
+    staging = target.with_name(f".{target.name}.tmp")
+    shutil.rmtree(staging, ignore_errors=True)
+    shutil.copytree(agent, staging)
+    provenance = {
+        "commit": commit,
+        "command": command,
+        "config": _config(run_dir),
+        "seed": _config(run_dir).get("seed", 0),
+        "steps": summary["steps"],
+        "wall_time_min": round(summary["seconds"] / 60, 1),
+        "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                    "torch_threads": summary.get("torch_threads", 1), "platform": platform.platform()},  # fmt: skip
+        "load": _load(load_log),
+        "learning_curve": {"answer_loss": curve, "val_success_complete_h8": summary.get("val_history", [])},
+        "val": val or [],
+        "versions": {name: _version(name) for name in ("torch", "transformers", "tokenizers", "memctrl")},
+    }
+    atomic_write_text(staging / PROVENANCE, json.dumps(provenance, indent=1))
+    atomic_write_text(staging / TRACE, json.dumps(play_trace(staging), indent=1))
+    shutil.rmtree(target, ignore_errors=True)
+    os.replace(staging, target)
+    return target
+
+
+def _config(run_dir: Path) -> dict[str, Any]:
+    """The pretraining run's resolved config (Hydra's ``.hydra/config.yaml`` in the run's working directory, or
+    ``config.yaml`` beside it), as a dict; empty when neither exists."""
+    import yaml
+
+    for path in (run_dir / ".hydra" / "config.yaml", run_dir / "config.yaml"):
+        if path.is_file():
+            return yaml.safe_load(path.read_text())
+    return {}
+
+
+def _load(load_log: Path | None) -> dict[str, Any]:
+    """The 1-minute load average sampled while training (lines ``<time> <loadavg fields>``): min, mean, max."""
+    if load_log is None or not Path(load_log).is_file():
+        return {}
+    values = [float(line.split()[1]) for line in Path(load_log).read_text().splitlines() if line.strip()]
+    return {"samples": len(values), "min": min(values), "mean": round(sum(values) / len(values), 2), "max": max(values),
+            "note": "1-minute load average of the whole machine (2 cores); other work shared the second core"}  # fmt: skip
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _version(name: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return None
+
+
+def main() -> None:
+    """``python -m memctrl.agent.shipped --run D --commit C --command "..."``: ship D's agent."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--run", required=True, type=Path, help="a finished memctrl.pretrain_agent output_dir")
+    parser.add_argument("--commit", required=True, help="the commit of the code that trained it")
+    parser.add_argument("--command", required=True, help="the command that trained it")
+    parser.add_argument("--val", type=Path, help="JSON lines of memctrl.agent.play on the val split")
+    parser.add_argument("--load", type=Path, help="the load log sampled while it trained")
+    parser.add_argument("--target", type=Path, default=SHIPPED_DIR)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    val = [json.loads(line) for line in args.val.read_text().splitlines() if line.strip()] if args.val else None
+    print(ship(args.run, commit=args.commit, command=args.command, val=val, load_log=args.load, target=args.target))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,100 @@
+"""The agent shipped in memctrl/agent/shipped/: loads with the Auto classes alone, plays as it did when shipped,
+sees no unknown token on val, carries its provenance, and is what configs/agent.yaml plays."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+from transformers import AutoModelForImageTextToText, AutoProcessor
+
+from memctrl.agent import data
+from memctrl.agent.shipped import (
+    PROVENANCE,
+    PROVENANCE_FIELDS,
+    TRACE,
+    backbone_options,
+    play_trace,
+    shipped_agent,
+)
+from memctrl.agent.teacher import demonstrations
+from memctrl.agent.tokenizer import UNK
+from memctrl.backbones import prompts
+from memctrl.backbones.decoding import decode_plan
+from memctrl.backbones.hf import resize_image
+from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
+from memctrl.envs.memory_env import EMPTY_PLAN
+from memctrl.memory import MemoryBank, play_memory_step
+from memctrl.stages import resolve_own_agent, trains_own_agent
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_shipped_agent_loads_with_the_auto_classes_alone_and_plays_an_episode():
+    """transformers' Auto classes and a plain generate loop, no MemCtrl backbone: a val episode to its end."""
+    agent = shipped_agent()
+    model = AutoModelForImageTextToText.from_pretrained(agent)
+    processor = AutoProcessor.from_pretrained(agent)
+    options = backbone_options(agent)
+    env = BabyAIEBEnv("base", split="val", resolution=options["image_size"])
+    observation, bank, done, readable = env.reset(0), MemoryBank(8), False, 0
+    names = list(env.language_skill_set)
+    while not done:
+        messages, images = prompts.action_messages(observation, env.episode_language_instruction, bank.context(),
+                                                   names, style=options["prompt"])  # fmt: skip
+        text = processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+        inputs = processor(text=[text], images=[[resize_image(images[0], options["image_size"])]],
+                           return_tensors="pt", add_special_tokens=False)  # fmt: skip
+        with torch.no_grad():
+            out = model.generate(**inputs, max_new_tokens=options["max_new_tokens"], do_sample=False)
+        answer = processor.tokenizer.decode(out[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True)
+        plan = decode_plan(answer, names)
+        readable += bool(plan)
+        step = play_memory_step(env, bank, observation, plan[0] if plan else EMPTY_PLAN, True, reasoning=answer)
+        observation, done = step.observation, step.done
+    assert readable >= 1 and observation["env_step"] >= 1  # it answered in its format and the episode ran
+
+
+def test_the_shipped_agent_plays_as_it_played_when_it_was_shipped():
+    agent = shipped_agent()
+    recorded = json.loads((agent / TRACE).read_text())
+    assert play_trace(agent) == recorded
+
+
+def test_the_provenance_file_has_every_field():
+    provenance = json.loads((shipped_agent() / PROVENANCE).read_text())
+    assert set(PROVENANCE_FIELDS) <= set(provenance)
+    assert len(provenance["commit"]) == 40 and provenance["steps"] > 0 and provenance["wall_time_min"] > 0
+    assert provenance["config"]["pretrain"]["prompt"] == backbone_options(shipped_agent())["prompt"]
+    assert provenance["learning_curve"]["answer_loss"] and provenance["val"]
+
+
+def test_val_prompts_produce_no_unknown_token():
+    agent = shipped_agent()
+    processor = AutoProcessor.from_pretrained(agent)
+    options = backbone_options(agent)
+    cfg = SimpleNamespace(**{key: options[key] for key in ("prompt", "describe_observation", "image_size")})
+    unknown, total, rng = 0, 0, np.random.default_rng(0)
+    for subset in SUBSETS:
+        env = BabyAIEBEnv(subset, split="val", resolution=options["image_size"])
+        for index in range(3):
+            demos = demonstrations(env, index, policy="complete", rate=1.0, horizon=None, action_noise=0.3, rng=rng)
+            batch = data.encode(processor, demos, cfg)
+            real = batch["attention_mask"].bool()
+            unknown += int((batch["input_ids"][real] == processor.tokenizer.convert_tokens_to_ids(UNK)).sum())
+            total += int(real.sum())
+    assert total > 10_000 and unknown == 0
+
+
+def test_the_agent_config_plays_the_shipped_agent_with_the_options_it_was_trained_for(tmp_path):
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="agent", overrides=[f"output_dir={tmp_path}"])
+    assert not trains_own_agent(cfg)
+    assert resolve_own_agent(cfg).backbone.model == str(shipped_agent())
+    trained_for = backbone_options(shipped_agent())
+    assert {key: cfg.backbone[key] for key in trained_for} == trained_for
+    assert cfg.env.resolution == trained_for["image_size"]
