@@ -27,7 +27,7 @@ worlds) and a planner stand-in instead of EB-ALFRED/EB-Habitat and a 7B MLLM; on
 agent step, so the gate sees every observation; a second offline head on hindsight labels is our addition.
 
 Run:
-    python -m memctrl.train                                   # the CPU default (about 2 minutes on 2 cores)
+    python -m memctrl.train                                   # the CPU default (about 6 minutes on 2 cores)
     python -m memctrl.train --config-name toy                 # everything in seconds
     python -m memctrl.train --config-name counterfactual      # + head_counterfactual (about 25 min on 2 busy cores)
     python -m memctrl.train backbone=qwen2_5_vl_7b                         # a real MLLM on a GPU
