@@ -33,6 +33,7 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, PrioritizedSample
 from tqdm import tqdm
 
 from memctrl.checkpoint import CheckpointError
+from memctrl.errors import ConfigError
 from memctrl.labels import LABEL_RULES, check_rule, hindsight_labels, paper_labels
 from memctrl.memory import MemoryBank, memory_entry, update_memory
 
@@ -106,7 +107,7 @@ class ExpertBuffer:
         positives = float(labels.sum())
         negatives = float(len(labels)) - positives
         if positives == 0 or negatives == 0:
-            raise ValueError(
+            raise ConfigError(
                 f"expert buffer has {positives:.0f} positive and {negatives:.0f} negative {self.label_key} samples; "
                 "both classes are needed: raise expert.p_random (more failures) or collect more episodes"
             )

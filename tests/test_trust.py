@@ -261,3 +261,13 @@ def test_a_full_disk_prints_one_line_naming_the_file(tmp_path, monkeypatch, caps
     line = capsys.readouterr().err.strip()
     assert "\n" not in line and line.startswith("error: no space left on the device while writing ")
     assert line.endswith(f"free some space, then rerun the same command to resume the run in {tmp_path}")
+
+
+def test_an_expert_buffer_of_one_class_is_a_one_line_error(tmp_path, capsys):
+    from memctrl.errors import run_cli
+
+    with pytest.raises(SystemExit) as exit_info:  # one episode per subset: every paper label is positive
+        run_cli(train, toy(tmp_path, "expert.episodes_per_subset=1", "expert.p_random=0.0"))
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip()
+    assert "\n" not in line and "both classes are needed: raise expert.p_random" in line
