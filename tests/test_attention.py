@@ -102,13 +102,15 @@ def test_other_masks_and_calls_go_to_transformers_sdpa_unchanged():
     assert torch.equal(got, expected)
 
 
-def test_is_the_cpu_default_and_takes_the_unpadded_path(monkeypatch):
+def spy_attention(monkeypatch) -> tuple[list[int], list[tuple[int, int]]]:
+    """Record the query length of every 4-D mask ``sdpa_mask`` builds (``None``, sdpa's ``is_causal``, is not one)
+    and the (queries, keys) of every per-row attention ``sdpa_unpadded`` runs."""
     built, rows = [], []
     build, row_attention = attention.sdpa_mask, attention._row_attention
 
     def spy_mask(**kwargs):
         mask = build(**kwargs)
-        if mask is not None:  # None: sdpa's is_causal (an unpadded prompt, or a prefix prefilled alone)
+        if mask is not None:
             built.append(kwargs["q_length"])
         return mask
 
@@ -118,6 +120,11 @@ def test_is_the_cpu_default_and_takes_the_unpadded_path(monkeypatch):
 
     monkeypatch.setattr(attention, "sdpa_mask", spy_mask)
     monkeypatch.setattr(attention, "_row_attention", spy_row)
+    return built, rows
+
+
+def test_is_the_cpu_default_and_takes_the_unpadded_path(monkeypatch):
+    built, rows = spy_attention(monkeypatch)
     backbone = HFBackbone(str(tiny_model_dir("qwen2_5_vl")), max_new_tokens=2, image_size=56, prefix_cache=False)
     assert backbone.model.config._attn_implementation == attention.NAME
     image = np.zeros((8, 8, 3), dtype=np.uint8)

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_attention import spy_attention
 from test_hf_backbone import INSTRUCTION, CallCounter, batch, entry
 from tiny_models import LLAVA, SAMPLE_ACTIONS, sample_observation, tiny_model_dir
 
-from memctrl.backbones import attention, prompts
+from memctrl.backbones import prompts
 from memctrl.backbones.compact_prompts import compact_lead
 from memctrl.backbones.hf import HFBackbone
 from memctrl.backbones.prefix_cache import PrefixCache, prefix_lengths
@@ -173,21 +174,7 @@ def test_full_prompt_embedding_needs_the_action_names():
 def test_a_step_after_a_reused_prefix_runs_per_row_without_a_mask(kind, monkeypatch):
     """``sdpa_unpadded`` runs the rest of each row against its cached keys (fewer queries than keys) itself,
     building no 4-D mask for the prefill."""
-    built, rows = [], []
-    build, row_attention = attention.sdpa_mask, attention._row_attention
-
-    def spy_mask(**kwargs):
-        mask = build(**kwargs)
-        if mask is not None:  # None: sdpa's is_causal (an unpadded prompt, or a prefix prefilled alone)
-            built.append(kwargs["q_length"])
-        return mask
-
-    def spy_row(query, key, value, scaling):
-        rows.append((query.shape[2], key.shape[2]))
-        return row_attention(query, key, value, scaling)
-
-    monkeypatch.setattr(attention, "sdpa_mask", spy_mask)
-    monkeypatch.setattr(attention, "_row_attention", spy_row)
+    built, rows = spy_attention(monkeypatch)
     _, reusing = pair(kind)
     reusing.act_and_embed(*episode_steps(3)[0])
     assert set(built) <= {1}  # only decode steps' masks
