@@ -38,11 +38,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         for name in state.stages:
             if name in STAGES and not STAGES[name].cached:
                 state.verify(name)
-                training_only = {key: value for key, value in stage_config(cfg, name).items()
-                                 if key.split(".")[0] not in CACHE_BLOCKS}  # fmt: skip
-                recorded = {key: value for key, value in state.stages[name]["config"].items()
-                            if key.split(".")[0] not in CACHE_BLOCKS}  # fmt: skip
-                changes = differences(recorded, training_only)
+                changes = differences(_training_only(state.stages[name]["config"]),
+                                      _training_only(stage_config(cfg, name)))  # fmt: skip
                 if changes:
                     raise StaleStageError(
                         f"memctrl.evaluate trains nothing, and the finished {name!r} stage in {run.root} trained with "
@@ -50,6 +47,11 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                         f"trained, or retrain with python -m memctrl.train restart_stage={name} and the new settings"
                     )
         return evaluate_methods(cfg, report_dir=run.report(cfg.eval.split))
+
+
+def _training_only(config: dict[str, Any]) -> dict[str, Any]:
+    """The flat keys of a stage's config that only training reads (not what evaluation measures under)."""
+    return {key: value for key, value in config.items() if key.split(".")[0] not in CACHE_BLOCKS}
 
 
 @hydra.main(config_path="pkg://configs", config_name="default", version_base="1.3")
