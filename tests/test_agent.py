@@ -99,6 +99,23 @@ def test_the_teacher_sees_only_the_context_its_memory_policy_built():
     assert set(MEMORY_POLICIES) == {"complete", "none", "random", "rule"}
 
 
+def test_memory_policies_choose_the_contexts_a_chunk_is_drawn_from():
+    """``pretrain.memory_policies`` is the list episodes draw their memory policy from: with ``[none]`` no row has a
+    context, with ``[complete]`` and one horizon every later step holds one; the default list draws the chunks
+    the shipped agent was trained on (the same policies in the same order); an unknown name stops with the valid
+    ones."""
+    envs = {subset: BabyAIEBEnv(subset, split="train", render=False) for subset in SUBSETS}
+    rows = lambda cfg: [row for batch in data.draw_chunk(cfg, envs, 0, 0) for row in batch]  # noqa: E731
+    assert all(row.context == [] for row in rows(toy_config(memory_policies=["none"])))
+    full = rows(toy_config(memory_policies=["complete"], horizons=[8]))
+    assert all(len(row.context) == min(8, row.observation["env_step"]) for row in full)
+    steps = lambda cfg: [[(e.step, e.action) for e in row.context] for row in rows(cfg)]  # noqa: E731
+    assert list(toy_config().memory_policies) == list(MEMORY_POLICIES)
+    assert steps(toy_config()) == steps(toy_config(memory_policies=None))
+    with pytest.raises(ValueError, match=r"'always'.*valid policies are \['complete', 'none', 'random', 'rule'\]"):
+        pretrain(toy_config(memory_policies=["complete", "always"]), Path("unused"), seed=0, progress=False)
+
+
 def test_with_an_actor_the_agent_plays_and_the_teacher_only_labels():
     """DAgger: every executed action is the actor's (the complete memory records what was executed), while each
     demonstration's label is the teacher's action in the state the actor reached."""

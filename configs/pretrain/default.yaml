@@ -28,6 +28,8 @@ max_new_tokens: 16                    # tokens; the compact answer is about 11
 
 # Demonstrations (teacher.py): ContextPlanner with every imperfection off, on contexts from mixed memory policies.
 horizons: [2, 4, 8, null]             # context horizons drawn per episode (null = unlimited)
+memory_policies: [complete, none, random, rule]   # memory policies drawn per episode, uniformly (teacher.py;
+                                      # list one twice to draw it twice as often)
 random_rates: [0.25, 0.5, 0.75]       # keep rates of the "random" memory policy, drawn per episode
 action_noise: 0.1                     # chance per step of executing a random action (the label stays the teacher's)
 dagger_share: 0.0                     # DAgger: share of episodes the agent itself plays, the teacher labelling

@@ -37,11 +37,12 @@ def draw_chunk(
     trained), each episode is played by it with chance ``cfg.dagger_share`` and labelled by the teacher (DAgger).
     """
     rng = np.random.default_rng([seed, chunk])
+    policies = memory_policies(cfg)
     need = cfg.steps_per_chunk * cfg.batch_size
     rows: list[Demonstration] = []
     while len(rows) < need:
         subset = SUBSETS[int(rng.integers(len(SUBSETS)))]
-        policy = MEMORY_POLICIES[int(rng.integers(len(MEMORY_POLICIES)))]
+        policy = policies[int(rng.integers(len(policies)))]
         horizon = cfg.horizons[int(rng.integers(len(cfg.horizons)))]
         rate = float(rng.choice(cfg.random_rates))
         player = actor if actor is not None and rng.random() < cfg.dagger_share else None
@@ -53,6 +54,16 @@ def draw_chunk(
     order = sorted(order, key=lambda i: len(rows[i].context))
     batches = [[rows[i] for i in order[k : k + cfg.batch_size]] for k in range(0, need, cfg.batch_size)]
     return [batches[i] for i in rng.permutation(len(batches))]
+
+
+def memory_policies(cfg: Any) -> list[str]:
+    """The memory policies episodes are drawn from, uniformly (``pretrain.memory_policies``; a policy listed twice is
+    drawn twice as often), checked against :data:`MEMORY_POLICIES`."""
+    policies = list(cfg.get("memory_policies") or MEMORY_POLICIES)
+    unknown = sorted(set(policies) - set(MEMORY_POLICIES))
+    if unknown:
+        raise ValueError(f"pretrain.memory_policies has {unknown}; valid policies are {list(MEMORY_POLICIES)}")
+    return policies
 
 
 def train_envs(resolution: int) -> dict[str, BabyAIEBEnv]:

@@ -81,6 +81,7 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
             f"pretrain.image_size={cfg.image_size} must be 7 * model.patch_size = {7 * cfg.model.patch_size} px "
             f"(one patch per view tile)"
         )
+    data.memory_policies(cfg)  # an unknown policy stops here, before any work
     hf_logging.disable_progress_bar()
     torch.set_num_threads(cfg.torch_threads)
     processor_dir, checkpoint = work / "processor", work / "checkpoint.pt"
