@@ -52,7 +52,7 @@ def measure(cfg: Any, backbone: Any, method: str, results: dict, episodes: int) 
     metered = MeteredBackbone(backbone)
     tokens = backbone.prompt_tokens
     records = evaluate_gate(cfg, gate, metered, subsets=list(cfg.subsets), num_episodes=episodes,
-                            ask_agent_keep=spec.ask_agent_keep, desc=method)  # fmt: skip
+                            ask_agent_keep=spec.ask_agent_keep)  # fmt: skip
     return {
         "tokens_per_step": (backbone.prompt_tokens - tokens) / max(1, metered.rows),
         "seconds_per_step": metered.seconds / max(1, metered.rows),

@@ -32,7 +32,6 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tqdm import tqdm
 
 from memctrl.backbones.decoding import decode_plan
 from memctrl.branching import BRANCHES
@@ -286,7 +285,7 @@ def collect_counterfactual_episodes(
     seed: int = 0,
     episode_offset: int = 0,
     subset_id: int = 0,
-    progress: bool = False,
+    on_episode: Callable[[], None] | None = None,
 ) -> tuple[TensorDict, dict[str, float]]:
     """Play ``num_episodes`` random episodes of ``collector.env`` under ``gate`` and branch every decision.
 
@@ -302,7 +301,7 @@ def collect_counterfactual_episodes(
     """
     rng = np.random.default_rng(seed)
     embeddings, rows, successes = [], [], 0
-    for e in tqdm(range(num_episodes), desc="counterfactual", disable=not progress, leave=False):
+    for e in range(num_episodes):
         episode = collector.play(int(rng.integers(collector.env.number_of_episodes)), gate,
                                  episode_id=episode_offset + e)  # fmt: skip
         successes += episode.success
@@ -312,6 +311,8 @@ def collect_counterfactual_episodes(
                          "weight_counterfactual": abs(delta),
                          "keep": float(step.keep), "valid": float(step.valid), **step.kind,
                          "episode_id": episode_offset + e, "step": t, "subset_id": subset_id})  # fmt: skip
+        if on_episode is not None:
+            on_episode()
     ints = ("action_kind", "episode_id", "step", "subset_id")
     columns = {key: torch.tensor([[row[key]] for row in rows], dtype=torch.int64 if key in ints else torch.float32)
                for key in (rows[0] if rows else ())}  # fmt: skip

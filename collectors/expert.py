@@ -22,7 +22,7 @@ memmap storage corrupts per-row strings), with the text in a ``texts.jsonl`` sid
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -30,7 +30,6 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
-from tqdm import tqdm
 
 from memctrl.checkpoint import CheckpointError
 from memctrl.errors import ConfigError
@@ -174,7 +173,7 @@ def collect_expert_episodes(
     subset_id: int = 0,
     horizon: int | None = None,
     label_rules: Sequence[str] = LABEL_RULES,
-    progress: bool = False,
+    on_episode: Callable[[], None] | None = None,
 ) -> tuple[TensorDict, list[dict[str, Any]], dict[str, float]]:
     """Roll out ``expert`` for ``num_episodes`` on ``env`` and label every step.
 
@@ -192,7 +191,7 @@ def collect_expert_episodes(
     rows: list[dict[str, Any]] = []
     embeddings: dict[str, list[torch.Tensor]] = {rule: [] for rule in label_rules}
     successes = 0
-    for e in tqdm(range(num_episodes), desc="expert", disable=not progress, leave=False):
+    for e in range(num_episodes):
         index = (
             e % env.number_of_episodes
             if episodes == "sequential"
@@ -252,6 +251,8 @@ def collect_expert_episodes(
                     **{f"label_{rule}": labels[rule][t] for rule in label_rules},
                 }
             )
+        if on_episode is not None:
+            on_episode()
     n = len(rows)
 
     def column(key: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:

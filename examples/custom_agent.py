@@ -200,7 +200,7 @@ def main(output_dir: str | Path | None = None) -> dict[str, Any]:
         out: dict[str, Any] = {"gates": {}}
         for name in ("none", "complete"):
             records = evaluate_gate(cfg, make_gate(name), agent, subsets=list(cfg.subsets),
-                                    num_episodes=cfg.eval.episodes, desc=name)  # fmt: skip
+                                    num_episodes=cfg.eval.episodes)  # fmt: skip
             summary = summarize(records, list(cfg.subsets))
             out["gates"][name] = {
                 "success": summary["success"]["avg"],

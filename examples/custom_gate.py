@@ -86,7 +86,7 @@ def main(stride: int = 3, output_dir: str | Path | None = None) -> dict[str, dic
         results = {}
         for name, gate in gates.items():
             records: list[EpisodeRecord] = evaluate_gate(
-                cfg, gate, backbone, subsets=list(cfg.subsets), num_episodes=cfg.eval.episodes, desc=name
+                cfg, gate, backbone, subsets=list(cfg.subsets), num_episodes=cfg.eval.episodes
             )
             summary = summarize(records, list(cfg.subsets))
             results[name] = {"success": summary["success"]["avg"], "kept_fraction": summary["kept_fraction"],

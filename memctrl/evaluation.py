@@ -19,7 +19,7 @@ import json
 import logging
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,6 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from tqdm import tqdm
 
 from memctrl.backbones.base import Backbone
 from memctrl.checkpoint import CheckpointError, atomic_write_text, file_digest
@@ -38,6 +37,7 @@ from memctrl.gates import rate_after_first
 from memctrl.methods import METHODS, evaluation_order
 from memctrl.metrics import EpisodeRecord, paired_comparisons, summarize
 from memctrl.parallel import run_jobs
+from memctrl.progress import StageProgress
 from memctrl.report import write_results
 from memctrl.rundir import RunDir, RunState
 
@@ -55,20 +55,23 @@ def evaluate_methods(
     run = RunDir(cfg.output_dir)
     backbone = backbone if backbone is not None else make_backbone(cfg.backbone)
     methods = list(cfg.eval.methods)
-    results: dict[str, Any] = {"methods": _evaluate(cfg, backbone, methods, run)}
-    paired = paired_comparisons(results["methods"])  # each head against its rivals, episode by episode
-    if paired:
-        results["paired"] = paired
-    sweep = {}
-    # The sweep's columns: the training horizon (already evaluated above) among the swept ones, in order.
+    # The sweep's columns: the training horizon (already evaluated first) among the swept ones, in order.
     horizons = list(cfg.eval.horizons)
     if horizons and cfg.memory.horizon not in horizons:
         horizons = sorted(horizons + [cfg.memory.horizon], key=lambda h: float("inf") if h is None else h)
     swept_methods = methods if cfg.eval.sweep_methods is None else list(cfg.eval.sweep_methods)
-    for horizon in horizons:
-        swept = OmegaConf.merge(cfg, {"memory": {"horizon": horizon}})
-        key = "unlimited" if horizon is None else str(horizon)
-        sweep[key] = _evaluate(swept, backbone, swept_methods, run)
+    per_method = len(cfg.subsets) * cfg.eval.episodes
+    total = per_method * (len(methods) + len(swept_methods) * len(horizons))
+    with StageProgress("eval", total, enabled=cfg.progress) as bar:
+        results: dict[str, Any] = {"methods": _evaluate(cfg, backbone, methods, run, bar)}
+        sweep = {}
+        for horizon in horizons:
+            swept = OmegaConf.merge(cfg, {"memory": {"horizon": horizon}})
+            key = "unlimited" if horizon is None else str(horizon)
+            sweep[key] = _evaluate(swept, backbone, swept_methods, run, bar)
+    paired = paired_comparisons(results["methods"])  # each head against its rivals, episode by episode
+    if paired:
+        results["paired"] = paired
     if sweep:
         results["sweep"] = sweep
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
@@ -97,8 +100,11 @@ def cache_key(cfg: DictConfig, method: str, keep_rate: float | None) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], run: RunDir) -> dict[str, dict]:
-    """Every method at ``cfg.memory.horizon``; each summary is cached as it finishes (resumable).
+def _evaluate(
+    cfg: DictConfig, backbone: Backbone, methods: list[str], run: RunDir, bar: StageProgress
+) -> dict[str, dict]:
+    """Every method at ``cfg.memory.horizon``; each summary is cached as it finishes (resumable). ``bar`` counts
+    the episodes played (a cached method's at once).
 
     A method evaluated again gets a new result directory whole: its EmbodiedBench-format episodes are written into
     ``.<method>.partial`` and moved into place when the method finishes, so no episode file or summary of an earlier
@@ -113,6 +119,7 @@ def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], run: RunD
         cached = _read_cached(path)
         if cached is not None and cached.get("key") == key:
             out[method] = cached["summary"]
+            bar.update(len(cfg.subsets) * cfg.eval.episodes)
             continue
         if cached is not None:
             log.info("re-evaluating %s: %s was computed with other settings or another head", method, path)
@@ -122,7 +129,9 @@ def _evaluate(cfg: DictConfig, backbone: Backbone, methods: list[str], run: RunD
             jobs = [(method, keep_rate, [subset], staging) for subset in cfg.subsets]
         else:
             jobs = [(method, keep_rate, list(cfg.subsets), staging)]
-        records = [r for part in run_jobs(cfg, evaluate_method, jobs, backbone) for r in part]
+        sizes = [len(job[2]) * cfg.eval.episodes for job in jobs]
+        parts = run_jobs(cfg, evaluate_method, jobs, backbone, on_episode=bar.tick, sizes=sizes, on_done=bar.update)
+        records = [r for part in parts for r in part]
         out[method] = summarize(records, cfg.subsets)
         path.unlink(missing_ok=True)  # never a summary beside the directory of another evaluation
         shutil.rmtree(final, ignore_errors=True)
@@ -158,12 +167,13 @@ def _read_cached(path: Path) -> dict | None:
 
 
 def evaluate_method(
-    cfg: DictConfig, backbone: Backbone, method: str, keep_rate: float | None, subsets: list[str], results_dir: Path
+    cfg: DictConfig, backbone: Backbone, method: str, keep_rate: float | None, subsets: list[str], results_dir: Path,
+    on_episode: Callable[[], None] | None = None,
 ) -> list[EpisodeRecord]:
     """One evaluation method on ``subsets`` (a job for ``run_jobs``)."""
     gate = make_method_gate(cfg, method, embedding_dim=backbone.embedding_dim, keep_rate=keep_rate)
     return evaluate_gate(cfg, gate, backbone, subsets=subsets, num_episodes=cfg.eval.episodes,
-                         ask_agent_keep=METHODS[method].ask_agent_keep, desc=method,
+                         ask_agent_keep=METHODS[method].ask_agent_keep, on_episode=on_episode,
                          results_dir=results_dir)  # fmt: skip
 
 
@@ -175,7 +185,7 @@ def evaluate_gate(
     subsets: Sequence[str],
     num_episodes: int,
     ask_agent_keep: bool = False,
-    desc: str = "eval",
+    on_episode: Callable[[], None] | None = None,
     results_dir: Path | None = None,
 ) -> list[EpisodeRecord]:
     """Play the first ``num_episodes`` episodes of ``cfg.eval.split`` of every subset with ``gate`` deciding b.
@@ -199,8 +209,8 @@ def evaluate_gate(
                 f"choose eval.episodes in [1, {available}]"
             )
         subset_dir = None if results_dir is None else results_dir / subset / "results"
-        records.extend(play_episodes(env, gate, subset, num_episodes, desc=f"{desc}/{subset}",
-                                     progress=cfg.progress, results_dir=subset_dir))  # fmt: skip
+        records.extend(play_episodes(env, gate, subset, num_episodes, on_episode=on_episode,
+                                     results_dir=subset_dir))  # fmt: skip
         if subset_dir is not None:
             summarize_results(subset_dir)
         env.close()
@@ -213,8 +223,7 @@ def play_episodes(
     subset: str,
     num_episodes: int,
     *,
-    desc: str = "eval",
-    progress: bool = False,
+    on_episode: Callable[[], None] | None = None,
     results_dir: Path | None = None,
 ) -> list[EpisodeRecord]:
     """Play episodes ``0 .. num_episodes - 1`` of a ``MemoryControlEnv`` (built with ``episodes="sequential"``)
@@ -225,7 +234,6 @@ def play_episodes(
     batch = env.batch_size[0]
     done_episodes: dict[int, EpisodeRecord] = {}
     steps, kept, invalid = [0] * batch, [0] * batch, [0] * batch
-    bar = tqdm(total=num_episodes, desc=desc, disable=not progress, leave=False)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         while len(done_episodes) < num_episodes:
@@ -242,12 +250,12 @@ def play_episodes(
                         done_episodes[index] = EpisodeRecord(
                             subset, index, bool(nxt["task_success"][k].item() > 0.5), steps[k], kept[k], invalid[k]
                         )
-                        bar.update(1)
+                        if on_episode is not None:
+                            on_episode()
                         if results_dir is not None:
                             write_episode_result(results_dir, index, env.finished_infos[k])
                     steps[k] = kept[k] = invalid[k] = 0
             td = td_next
-    bar.close()
     return [done_episodes[i] for i in sorted(done_episodes)]
 
 

@@ -128,16 +128,13 @@ def fit_bce(
     *,
     steps: range,
     name: str,
-    progress: bool = False,
     on_step: Callable[[int, Any], None] | None = None,
     checkpoint: Path | None = None,
 ) -> None:
     """The one BCE fitting loop (offline heads, counterfactual heads): ``loss_module(sample())["loss_bce"]``
     minimised by ``optimizer`` for each step in ``steps``, then ``on_step(step, out)``. A non-finite loss stops it
     with ``FloatingPointError``, naming the last good ``checkpoint`` if there is one."""
-    from tqdm import tqdm
-
-    for step in tqdm(steps, desc=name, disable=not progress, leave=False):
+    for step in steps:
         out = loss_module(sample())
         if not torch.isfinite(out["loss_bce"]):
             kept = f"the last good checkpoint is {checkpoint}" if checkpoint and checkpoint.is_file() else (

@@ -9,7 +9,7 @@ config once (a real MLLM per worker, as with the online collectors) and keeps it
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from typing import Any
 
@@ -18,16 +18,29 @@ from omegaconf import DictConfig, OmegaConf
 _WORKER_BACKBONE: Any = None  # one per worker process, built on its first job
 
 
-def run_jobs(cfg: DictConfig, job: Callable[..., Any], args: Sequence[tuple], backbone: Any) -> list[Any]:
-    """``job(cfg, backbone, *a)`` for every ``a`` in ``args``: here with ``backbone`` when ``num_workers`` is 1,
-    else in ``collector.num_workers`` spawned processes, each with its own backbone."""
+def run_jobs(
+    cfg: DictConfig,
+    job: Callable[..., Any],
+    args: Sequence[tuple],
+    backbone: Any,
+    *,
+    on_episode: Callable[[], None] | None = None,
+    sizes: Sequence[int] | None = None,
+    on_done: Callable[[int], None] | None = None,
+) -> list[Any]:
+    """``job(cfg, backbone, *a, on_episode=...)`` for every ``a`` in ``args``: here with ``backbone`` and
+    ``on_episode`` (called after each episode) when ``num_workers`` is 1, else in ``collector.num_workers`` spawned
+    processes, each with its own backbone, where ``on_done(sizes[j])`` reports job ``j``'s episodes as it ends."""
     if cfg.collector.num_workers <= 1 or len(args) <= 1:
-        return [job(cfg, backbone, *a) for a in args]
+        return [job(cfg, backbone, *a, on_episode=on_episode) for a in args]
     container = OmegaConf.to_container(cfg, resolve=True)
     workers = min(cfg.collector.num_workers, len(args))
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_in_worker, container, job, a) for a in args]
-        return [f.result() for f in futures]
+        futures = {pool.submit(_in_worker, container, job, a): j for j, a in enumerate(args)}
+        for future in as_completed(futures):
+            if on_done is not None and sizes is not None:
+                on_done(sizes[futures[future]])
+        return [future.result() for future in futures]
 
 
 def _in_worker(container: dict, job: Callable[..., Any], args: tuple) -> Any:
@@ -41,4 +54,4 @@ def _in_worker(container: dict, job: Callable[..., Any], args: tuple) -> Any:
         torch.set_num_threads(cfg.torch_threads)
     if _WORKER_BACKBONE is None:
         _WORKER_BACKBONE = make_backbone(cfg.backbone)
-    return job(cfg, _WORKER_BACKBONE, *args)
+    return job(cfg, _WORKER_BACKBONE, *args, on_episode=None)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,6 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.modules import MLP, ValueOperator
-from tqdm import tqdm
 
 from collectors.expert import ExpertBuffer, collect_expert_episodes
 from collectors.online import MemoryEnvFactory, make_online_collector, shutdown_collector
@@ -30,6 +30,7 @@ from memctrl.heads import MemoryHead, fit_bce, make_memory_actor
 from memctrl.methods import METHODS
 from memctrl.parallel import run_jobs
 from memctrl.policy_iteration import run_policy_iteration, save_head
+from memctrl.progress import StageProgress
 from memctrl.rundir import RunDir
 
 
@@ -57,7 +58,11 @@ def run_expert(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any) -> Expe
     chunks = [(i, subset, c, first, min(size, n - first), run.expert_chunk(i, c))
               for i, subset in enumerate(cfg.subsets) for c, first in enumerate(range(0, n, size))]  # fmt: skip
     missing = [job for job in chunks if not job[-1].is_file()]
-    run_jobs(cfg, collect_expert_chunk, missing, backbone)
+    left = sum(job[4] for job in missing)
+    with StageProgress("expert", len(cfg.subsets) * n, initial=len(cfg.subsets) * n - left,
+                       enabled=cfg.progress) as bar:  # fmt: skip
+        run_jobs(cfg, collect_expert_chunk, missing, backbone, on_episode=bar.tick,
+                 sizes=[job[4] for job in missing], on_done=bar.update)  # fmt: skip
     loaded = [load_checkpoint(path, "expert") for *_, path in chunks]
     # Sized to the samples collected: memmap storage writes its whole capacity to disk.
     buffer = ExpertBuffer(run.expert, capacity=max(1, sum(len(c["rows"]) for c in loaded)),
@@ -83,7 +88,8 @@ def run_expert(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any) -> Expe
 
 
 def collect_expert_chunk(
-    cfg: DictConfig, backbone: Any, i: int, subset: str, c: int, first: int, count: int, path: Path
+    cfg: DictConfig, backbone: Any, i: int, subset: str, c: int, first: int, count: int, path: Path,
+    on_episode: Callable[[], None] | None = None,
 ) -> None:
     """Expert chunk ``c`` of subset ``i``: ``count`` episodes seeded by the chunk's position, saved atomically."""
     seed = cfg.seed * 1_000_003 + i * 10_007 + c
@@ -91,7 +97,7 @@ def collect_expert_chunk(
     data, rows, stats = collect_expert_episodes(
         env, make_expert(cfg, RunDir(cfg.output_dir), seed=seed), backbone, num_episodes=count,
         seed=seed, episode_offset=i * cfg.expert.episodes_per_subset + first, subset_id=i,
-        horizon=cfg.memory.horizon, label_rules=list(cfg.expert.labels), progress=cfg.progress,
+        horizon=cfg.memory.horizon, label_rules=list(cfg.expert.labels), on_episode=on_episode,
     )  # fmt: skip
     save_checkpoint(path, {"data": data.to_dict(), "rows": rows, "stats": stats, "subset": subset})
 
@@ -101,11 +107,16 @@ def collect_expert_chunk(
 
 def run_offline(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any, heads: list[str]) -> dict[str, MemoryHead]:
     """Train each of ``heads`` with BCE on the expert buffer, one per label rule in ``expert.labels``."""
-    return {name: train_offline_head(cfg, backbone, run, logger, name) for name in heads}
+    with StageProgress("offline", len(heads) * cfg.offline.steps, unit="steps", enabled=cfg.progress) as bar:
+        return {name: train_offline_head(cfg, backbone, run, logger, name, on_step=bar.update) for name in heads}
 
 
-def train_offline_head(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any, name: str) -> MemoryHead:
-    """``name`` (an offline head) trained with BCE on class-balanced samples of its label rule; resumable."""
+def train_offline_head(
+    cfg: DictConfig, backbone: Any, run: RunDir, logger: Any, name: str,
+    on_step: Callable[[int], None] | None = None,
+) -> MemoryHead:
+    """``name`` (an offline head) trained with BCE on class-balanced samples of its label rule; resumable.
+    ``on_step(n)`` reports ``n`` more steps done (the ones a resumed run skips, then one per step)."""
     buffer = ExpertBuffer.load(run.expert, batch_size=cfg.offline.batch_size, label_key=f"label_{METHODS[name].labels}",
                                seed=cfg.seed, in_memory=True)  # fmt: skip
     buffer.balance()
@@ -114,8 +125,11 @@ def train_offline_head(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any,
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.offline.lr)
     checkpoint = run.checkpoint(name)
     first = _resume(checkpoint, "offline", head, optimizer, buffer.generator)
+    done = on_step or (lambda n: None)
+    done(first)
 
-    def on_step(step: int, out: TensorDict) -> None:
+    def after_step(step: int, out: TensorDict) -> None:
+        done(1)
         if step % 50 == 0 or step == cfg.offline.steps - 1:
             log_metrics(logger, {f"train/{name}_loss": out["loss_bce"].item(),
                                  f"train/{name}_accuracy": out["accuracy"].item()}, step)  # fmt: skip
@@ -123,7 +137,7 @@ def train_offline_head(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any,
             _save(checkpoint, head, optimizer, step + 1, buffer.generator)
 
     fit_bce(loss_module, optimizer, buffer.sample, steps=range(first, cfg.offline.steps), name=f"offline/{name}",
-            progress=cfg.progress, on_step=on_step, checkpoint=checkpoint)  # fmt: skip
+            on_step=after_step, checkpoint=checkpoint)  # fmt: skip
     head.save_pretrained(run.head(name))
     return head
 
@@ -139,7 +153,7 @@ def run_counterfactual(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any)
 
 def run_online(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any) -> MemoryHead:
     if cfg.online.algorithm == "counterfactual":
-        run_policy_iteration(cfg, backbone, run.root, logger, rounds=cfg.counterfactual.rounds)
+        run_policy_iteration(cfg, backbone, run.root, logger, rounds=cfg.counterfactual.rounds, stage="online")
         save_head(run.counterfactual_round(cfg.counterfactual.rounds - 1), run.head("head_cpi"))
         return MemoryHead.from_pretrained(run.head("head_cpi"))
     return run_reinforce(cfg, backbone, run, logger)
@@ -188,7 +202,9 @@ def run_reinforce(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any) -> M
         sync=cfg.collector.sync, backend=cfg.collector.backend, seed=seed,
     )  # fmt: skip
     try:
-        bar = tqdm(initial=first, total=cfg.online.iterations, desc="online", disable=not cfg.progress)
+        per_batch = cfg.online.episodes_per_batch
+        bar = StageProgress("online", cfg.online.iterations * per_batch, initial=first * per_batch,
+                            enabled=cfg.progress)  # fmt: skip
         batches = iter(collector)
         for iteration in range(first, cfg.online.iterations):
             if exact:
@@ -219,7 +235,7 @@ def run_reinforce(cfg: DictConfig, backbone: Any, run: RunDir, logger: Any) -> M
                 },
                 iteration,
             )
-            bar.update(1)
+            bar.update(per_batch)
             if (iteration + 1) % cfg.checkpoint.online_every == 0:
                 _save(checkpoint, head, optimizer, iteration + 1, critic=critic)
         bar.close()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,7 @@ from memctrl.checkpoint import atomic_write_text
 from memctrl.errors import ConfigError
 from memctrl.factories import log_metrics, make_embodied_env, needs_images
 from memctrl.heads import MemoryHead, fit_bce, make_memory_actor
+from memctrl.progress import StageProgress
 from memctrl.rundir import RunDir
 
 LABEL_KEY = "label_counterfactual"
@@ -57,24 +59,32 @@ def round_dir(output_dir: Path, r: int) -> Path:
 
 
 def run_policy_iteration(
-    cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, *, rounds: int
+    cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, *, rounds: int, stage: str = "counterfactual"
 ) -> MemoryHead:
     """Rounds ``0 .. rounds - 1``; returns the last round's head. A round whose head is saved is not redone.
+    One progress display for ``stage`` counts every round's episodes (and its val episodes, with
+    ``round_eval_episodes``).
 
     Its own torch random numbers (each head's initialisation is seeded by its round), so that the stages after it
     meet the same ones whether it ran or not.
     """
-    with torch.random.fork_rng(devices=[]):
-        return _rounds(cfg, backbone, output_dir, logger, rounds)
+    block, subsets = cfg.counterfactual, len(cfg.subsets)
+    per_round = subsets * (block.episodes_per_subset + (block.round_eval_episodes if rounds > 1 else 0))
+    with torch.random.fork_rng(devices=[]), StageProgress(stage, rounds * per_round, enabled=cfg.progress) as bar:
+        return _rounds(cfg, backbone, output_dir, logger, rounds, bar)
 
 
-def _rounds(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, rounds: int) -> MemoryHead:
+def _rounds(
+    cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, rounds: int, bar: StageProgress
+) -> MemoryHead:
     history: list[dict[str, Any]] = []
     head: MemoryHead | None = None
     for r in range(rounds):
         directory = round_dir(output_dir, r)
         gate = random_behaviour(cfg.counterfactual.behaviour_rate) if head is None else head_behaviour(head)
-        stats = collect_round(cfg, backbone, directory, r, gate)
+        if (directory / "stats.json").is_file():  # collected before: its episodes are done
+            bar.update(len(cfg.subsets) * cfg.counterfactual.episodes_per_subset)
+        stats = collect_round(cfg, backbone, directory, r, gate, on_episode=bar.tick)
         if (directory / "head" / "model.safetensors").is_file():
             head = MemoryHead.from_pretrained(directory / "head")
         else:
@@ -83,7 +93,7 @@ def _rounds(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, round
             head = fit_head(cfg, data, backbone.embedding_dim)
             head.save_pretrained(directory / "head")
         if rounds > 1 and cfg.counterfactual.round_eval_episodes:
-            stats |= evaluate_round(cfg, backbone, head)
+            stats |= evaluate_round(cfg, backbone, head, on_episode=bar.tick)
         history.append({"round": r, **{k: v for k, v in stats.items() if k != "delta_table"}})
         log_metrics(logger, {f"rollout/cpi_{k}": v for k, v in history[-1].items() if k != "round"}, r)
     if rounds > 1:
@@ -99,7 +109,8 @@ def _rounds(cfg: DictConfig, backbone: Any, output_dir: Path, logger: Any, round
 
 
 def collect_round(
-    cfg: DictConfig, backbone: Any, directory: Path, r: int, gate: KeepProbability
+    cfg: DictConfig, backbone: Any, directory: Path, r: int, gate: KeepProbability,
+    on_episode: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Round ``r``'s branched episodes into ``directory`` (reused when already there); returns its stats."""
     if (directory / "stats.json").is_file():
@@ -116,7 +127,7 @@ def collect_round(
                                             seed=seed)  # fmt: skip
         data, subset_stats = collect_counterfactual_episodes(
             collector, gate, num_episodes=block.episodes_per_subset, seed=seed,
-            episode_offset=i * block.episodes_per_subset, subset_id=i, progress=cfg.progress,
+            episode_offset=i * block.episodes_per_subset, subset_id=i, on_episode=on_episode,
         )  # fmt: skip
         parts.append(data)
         stats.append(subset_stats | {"env_steps": collector.env_steps, "agent_calls": collector.agent_calls})
@@ -167,12 +178,13 @@ def fit_head(cfg: DictConfig, data: TensorDict, embedding_dim: int) -> MemoryHea
     head = MemoryHead(embedding_dim, hidden_dim=cfg.offline.hidden_dim)
     loss_module = MemoryBCELoss(make_memory_actor(head), class_weight="none", sample_weight=not by_priority)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.offline.lr)
-    fit_bce(loss_module, optimizer, buffer.sample, steps=range(cfg.offline.steps), name="counterfactual/fit",
-            progress=cfg.progress)  # fmt: skip
+    fit_bce(loss_module, optimizer, buffer.sample, steps=range(cfg.offline.steps), name="counterfactual/fit")
     return head
 
 
-def evaluate_round(cfg: DictConfig, backbone: Any, head: MemoryHead) -> dict[str, float]:
+def evaluate_round(
+    cfg: DictConfig, backbone: Any, head: MemoryHead, on_episode: Callable[[], None] | None = None
+) -> dict[str, float]:
     """The head's val success and keep rate (deterministic, ``round_eval_episodes`` per subset)."""
     from memctrl.evaluation import evaluate_gate
     from memctrl.gates import make_gate
@@ -181,7 +193,7 @@ def evaluate_round(cfg: DictConfig, backbone: Any, head: MemoryHead) -> dict[str
     val.eval.split = "val"
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         records = evaluate_gate(val, make_gate("head", head=head), backbone, subsets=list(cfg.subsets),
-                                num_episodes=cfg.counterfactual.round_eval_episodes, desc="cpi/val")  # fmt: skip
+                                num_episodes=cfg.counterfactual.round_eval_episodes, on_episode=on_episode)  # fmt: skip
     return {"val_success": sum(r.success for r in records) / len(records),
             "val_keep_rate": sum(r.kept for r in records) / max(1, sum(r.steps for r in records))}  # fmt: skip
 
