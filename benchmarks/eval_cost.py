@@ -38,6 +38,7 @@ import math
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -90,31 +91,79 @@ def observation(episode: int, step: int, image_px: int) -> dict:
     return {**sample_observation(step=step, side=image_px, seed=100 * episode + step), "eval_set": "base"}
 
 
-def play_step(
-    run: Run, step: int, observations: list[dict], names: list[list[str]], batch: int, keep: bool
-) -> None:
-    """Step ``step`` of every episode: the agent's answers (timed), the executed actions, the memory updates."""
-    episodes = range(len(observations))
+@dataclass
+class Episodes:
+    """The N episodes every variant plays: per step, the episodes still running, what each is shown, and the
+    executed action (a function of the agent's answer and the episode, the same for every variant)."""
+
+    length: int  # steps of the longest episode
+    active: Callable[[int], list[int]]  # step -> the episodes still running
+    observation: Callable[[int, int], dict]  # (episode, step) -> the observation
+    instruction: Callable[[int], str]
+    names: Callable[[int], list[str]]
+    executed: Callable[[int, int, str], MemoryEntry]  # (episode, step, answer) -> the memory entry of the step
+
+
+def eb_alfred_episodes(n: int, steps: int, image_px: int) -> Episodes:
+    """Synthetic EB-ALFRED episodes: ``steps`` steps each, 162 + i actions in episode i; the executed action is
+    the one the plan names first, else a scripted one (a random model names none)."""
+    names = [alfred_actions(i) for i in range(n)]
+
+    def executed(i: int, step: int, answer: str) -> MemoryEntry:
+        plan = decode_plan(answer, names[i])
+        action = plan[0] if plan else names[i][(7 * step + i) % ALFRED_ACTIONS]  # the scripted stand-in
+        return MemoryEntry(observation(i, step, image_px), action, FEEDBACK, step=step)
+
+    return Episodes(steps, lambda step: list(range(n)), lambda i, step: observation(i, step, image_px),
+                    lambda i: INSTRUCTIONS[i % len(INSTRUCTIONS)], lambda i: names[i], executed)  # fmt: skip
+
+
+def teacher_episodes(n: int, steps: int, resolution: int) -> Episodes:
+    """BabyAI-EB val episodes (episode i: subset ``i % 5``, index ``i // 5``) as the shipped agent's teacher plays
+    them with complete memory, cut at ``steps`` steps: every variant is shown the teacher's observations and the
+    teacher's action is executed, so all variants play the same steps whatever the agent answers."""
+    import numpy as np
+
+    from memctrl.agent.teacher import demonstrations
+    from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
+
+    envs = {subset: BabyAIEBEnv(subset, split="val", resolution=resolution) for subset in SUBSETS}
+    rng = np.random.default_rng(0)
+    played = []
+    for i in range(n):
+        demos = demonstrations(envs[SUBSETS[i % len(SUBSETS)]], i // len(SUBSETS), policy="complete", rate=1.0,
+                               horizon=None, action_noise=0.0, rng=rng)[:steps]  # fmt: skip
+        played.append(demos)
+    # Step t's memory entry is the context entry the teacher's step t + 1 was shown (the last step needs none).
+    entries = [[d.context[-1] for d in demos[1:]] + [None] for demos in played]
+    return Episodes(max(len(d) for d in played), lambda step: [i for i in range(n) if step < len(played[i])],
+                    lambda i, step: played[i][step].observation, lambda i: played[i][0].instruction,
+                    lambda i: played[i][0].action_names, lambda i, step, answer: entries[i][step])  # fmt: skip
+
+
+def play_step(run: Run, step: int, episodes: Episodes, batch: int, keep: bool) -> None:
+    """Step ``step`` of every running episode: the agent's answers (timed), the executed actions, the memory
+    updates."""
+    active = episodes.active(step)
     size = batch if run.variant.batched else 1
     answers = []
     start = time.perf_counter()
-    for first in range(0, len(observations), size):
-        rows = episodes[first : first + size]
+    for first in range(0, len(active), size):
+        rows = active[first : first + size]
         # act_and_embed returns its embeddings on the CPU, which waits for a GPU to finish.
         texts, _ = run.backbone.act_and_embed(
-            [observations[i] for i in rows],
-            [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in rows],
+            [episodes.observation(i, step) for i in rows],
+            [episodes.instruction(i) for i in rows],
             [run.banks[i].context() for i in rows],
-            [names[i] for i in rows],
+            [episodes.names(i) for i in rows],
         )
         answers += texts
     run.seconds += time.perf_counter() - start
     run.answers.append(answers)
-    for i in episodes:
-        plan = decode_plan(answers[i], names[i])
-        action = plan[0] if plan else names[i][(7 * step + i) % ALFRED_ACTIONS]  # the scripted stand-in
-        entry = MemoryEntry(observations[i], action, FEEDBACK, step=step)
-        update_memory(run.banks[i], entry, keep or not run.variant.gated)
+    for i, answer in zip(active, answers, strict=True):
+        entry = episodes.executed(i, step, answer)
+        if entry is not None:
+            update_memory(run.banks[i], entry, keep or not run.variant.gated)
 
 
 def check_same_answers(runs: list[Run], label: str) -> bool:
@@ -136,6 +185,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    parser.add_argument(
+        "--agent", choices=("tiny-qwen", "shipped"), default="tiny-qwen",
+        help="tiny-qwen: a tiny random Qwen2.5-VL with EB-ALFRED's prompt on synthetic episodes; shipped: the "
+             "shipped BabyAI-EB agent with its own prompt on BabyAI-EB val episodes as its teacher plays them",
+    )  # fmt: skip
     parser.add_argument("--episodes", type=int, default=8, help="N, a multiple of --batch")
     parser.add_argument("--steps", type=int, default=30, help="steps per episode (EB-ALFRED's limit is 30)")
     parser.add_argument("--batch", type=int, default=8, help="B, episodes per call when batched")
@@ -162,40 +216,51 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     with tempfile.TemporaryDirectory() as tmp:
-        model = build_tiny_model(
-            "qwen2_5_vl", Path(tmp) / "qwen", hidden_size=args.hidden_size, num_hidden_layers=args.layers,
-            num_attention_heads=args.heads, vision_hidden_size=args.vision_hidden_size,
-            vision_layers=args.vision_layers, image_side=args.image_side,
-        )  # fmt: skip
+        if args.agent == "shipped":
+            from memctrl.agent.shipped import backbone_options, shipped_agent
+
+            agent, options = shipped_agent(), backbone_options(shipped_agent())
+            options = {**options, "device": args.device, "dtype": args.dtype}
+            episodes = teacher_episodes(args.episodes, args.steps, options["image_size"])
+            described = (f"the shipped BabyAI-EB agent ({agent}), prompt {options['prompt']!r}, "
+                         f"{options['max_new_tokens']} new tokens at most, BabyAI-EB val episodes as its teacher "
+                         f"plays them")  # fmt: skip
+        else:
+            agent = build_tiny_model(
+                "qwen2_5_vl", Path(tmp) / "qwen", hidden_size=args.hidden_size, num_hidden_layers=args.layers,
+                num_attention_heads=args.heads, vision_hidden_size=args.vision_hidden_size,
+                vision_layers=args.vision_layers, image_side=args.image_side,
+            )  # fmt: skip
+            options = {"prompt": "eb_alfred", "dtype": args.dtype, "device": args.device,
+                       "image_size": args.image_side, "max_new_tokens": args.max_new_tokens}  # fmt: skip
+            episodes = eb_alfred_episodes(args.episodes, args.steps, args.image_side)
+            described = (f"tiny random Qwen2.5-VL: hidden {args.hidden_size}, {args.layers} layers, {args.heads} "
+                         f"heads, {args.image_side} px images; prompt eb_alfred, {ALFRED_ACTIONS}+ actions; "
+                         f"answers capped at {args.max_new_tokens} new tokens")  # fmt: skip
 
         def backbone(prefix_cache: bool) -> HFBackbone:
-            return HFBackbone(
-                str(model), prompt="eb_alfred", dtype=args.dtype, device=args.device, image_size=args.image_side,
-                max_new_tokens=args.max_new_tokens, prefix_cache=prefix_cache,
-            )  # fmt: skip
+            return HFBackbone(str(agent), **{**options, "prefix_cache": prefix_cache})
 
         runs = [
             Run(v, backbone(v.prefix_cache), [MemoryBank(args.horizon if v.gated else None)
                                               for _ in range(args.episodes)])
             for v in VARIANTS
         ]  # fmt: skip
-        names = [alfred_actions(i) for i in range(args.episodes)]
         warm_up = backbone(prefix_cache=False)  # allocator, kernels, processor caches: paid before any timing
-        warm_up.act_and_embed([observation(0, 0, args.image_side)], [INSTRUCTIONS[0]], [[]], [names[0]])
+        warm_up.act_and_embed([episodes.observation(0, 0)], [episodes.instruction(0)], [[]], [episodes.names(0)])
         kept = math.ceil(args.steps / args.keep_every)
         device = torch.cuda.get_device_name() if runs[0].backbone.model.device.type == "cuda" else "cpu"
-        print(f"tiny random Qwen2.5-VL: hidden {args.hidden_size}, {args.layers} layers, {args.heads} heads, "
-              f"{args.image_side} px images, {args.dtype} on {device}, {torch.get_num_threads()} thread(s); "
-              f"prompt eb_alfred, {ALFRED_ACTIONS}+ actions; {args.episodes} episodes x {args.steps} steps; "
-              f"B = {args.batch}; gate keeps steps 0, {args.keep_every}, {2 * args.keep_every}, ... ({kept} of "
-              f"{args.steps}) at h = {args.horizon}; answers capped at {args.max_new_tokens} new tokens")  # fmt: skip
+        steps = sum(len(episodes.active(t)) for t in range(episodes.length))
+        print(f"{described}; {args.dtype} on {device}, {torch.get_num_threads()} thread(s); {args.episodes} "
+              f"episodes, {steps} steps in all (at most {args.steps} each); B = {args.batch}; gate keeps steps 0, "
+              f"{args.keep_every}, {2 * args.keep_every}, ... (at most {kept} of {args.steps}) at h = "
+              f"{args.horizon}")  # fmt: skip
 
-        for step in range(args.steps):
-            observations = [observation(i, step, args.image_side) for i in range(args.episodes)]
+        for step in range(episodes.length):
             keep = step % args.keep_every == 0
             turn = step % len(runs)
             for run in runs[turn:] + runs[:turn]:
-                play_step(run, step, observations, names, args.batch, keep)
+                play_step(run, step, episodes, args.batch, keep)
 
     n = args.episodes
     seconds = {r.variant: r.seconds / n for r in runs}

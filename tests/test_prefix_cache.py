@@ -164,6 +164,24 @@ def test_the_cache_keeps_the_most_recent_prefixes():
     assert "red ball" in kept[0] and "blue key" in kept[1]  # "open the grey door" was the least recently used
 
 
+def test_each_episode_lead_is_tokenized_once_while_it_is_cached(monkeypatch):
+    """An episode's lead is the same text at every step: the cache tokenizes it once (it cost as much as the whole
+    batch's tokenization on EB-ALFRED's ~9,700-token lead), and the lengths it finds are the same."""
+    backbone = HFBackbone(str(tiny_model_dir("qwen2_5_vl")), max_new_tokens=1, image_size=56, prefix_cache=True)
+    tokenizer, calls = backbone.processor.tokenizer, []
+
+    def counting(text, **kwargs):
+        calls.append(text)
+        return tokenizer(text, **kwargs)
+
+    monkeypatch.setattr(backbone.prefix_cache, "tokenizer", counting)
+    plain = HFBackbone(str(tiny_model_dir("qwen2_5_vl")), max_new_tokens=1, image_size=56)
+    for step in episode_steps(3):
+        assert backbone.act_and_embed(*step)[0] == plain.act_and_embed(*step)[0]
+    leads = len({text for text in calls})
+    assert len(calls) == leads >= 1  # each distinct lead once, not once per step and row
+
+
 def test_full_prompt_embedding_needs_the_action_names():
     backbone = HFBackbone(str(tiny_model_dir("qwen2_5_vl")), image_size=56)
     with pytest.raises(ValueError, match="needs action_names"):

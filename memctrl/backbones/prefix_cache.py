@@ -83,14 +83,12 @@ def prefix_lengths(
     tokenized alone (special tokens in the text are matched, none added)."""
     lengths = []
     for text, ids, mask in zip(prefix_texts, input_ids, attention_mask, strict=True):
-        real = ids[mask.bool()].tolist()
-        alone = tokenizer(text, add_special_tokens=False)["input_ids"]
-        n = 0
-        for a, b in zip(alone, real, strict=False):
-            if a != b:
-                break
-            n += 1
-        lengths.append(min(n, len(real) - 1))  # the prompt's last token is always prefilled (its logits)
+        real = ids[mask.bool()]
+        alone = torch.as_tensor(tokenizer(text, add_special_tokens=False)["input_ids"], dtype=real.dtype)
+        n = min(len(alone), len(real))
+        differ = (alone[:n] != real[:n].cpu()).nonzero()  # the first position where they part
+        same = int(differ[0]) if len(differ) else n
+        lengths.append(min(same, len(real) - 1))  # the prompt's last token is always prefilled (its logits)
     return lengths
 
 
@@ -118,6 +116,9 @@ class PrefixCache:
         self.embedding_layer = embedding_layer
         self.capacity = capacity
         self.entries: OrderedDict[tuple[int, ...], PrefixEntry] = OrderedDict()
+        # Each lead text's ids alone: an episode's lead is the same text at every step, and tokenizing it again
+        # (about 9,700 tokens for EB-ALFRED's) cost as much as tokenizing the whole batch.
+        self._lead_ids: OrderedDict[str, list[int]] = OrderedDict()
         self.prefilled = self.hits = self.misses = 0
 
     def __len__(self) -> int:
@@ -149,6 +150,16 @@ class PrefixCache:
             self.entries.popitem(last=False)
         return entry
 
+    def _tokenize_lead(self, text: str, **kwargs: Any) -> dict[str, list[int]]:
+        """``tokenizer(text, add_special_tokens=False)``, remembered for the last ``capacity`` lead texts."""
+        if text in self._lead_ids:
+            self._lead_ids.move_to_end(text)
+        else:
+            self._lead_ids[text] = self.tokenizer(text, add_special_tokens=False)["input_ids"]
+            while len(self._lead_ids) > self.capacity:
+                self._lead_ids.popitem(last=False)
+        return {"input_ids": self._lead_ids[text]}
+
     def batch(
         self,
         texts: Sequence[str],
@@ -160,7 +171,7 @@ class PrefixCache:
         the episode text ``leads[i]``; ``None`` when no position can be taken from the cache (a row with no
         prefix has the longest rest).
         """
-        lengths = prefix_lengths(self.tokenizer, lead_texts(texts, leads), input_ids, attention_mask)
+        lengths = prefix_lengths(self._tokenize_lead, lead_texts(texts, leads), input_ids, attention_mask)
         total = input_ids.shape[1]
         real = attention_mask.sum(dim=1).tolist()  # (B,)
         pads = [total - n for n in real]
