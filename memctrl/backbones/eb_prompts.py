@@ -10,7 +10,8 @@ The texts live in ``memctrl/backbones/eb_prompts/<env>.json``; the short planner
 
 What the paper changes (section "MLLM Prompts & Decoder Modifications"), and what MemCtrl's pipeline needs:
 
-* the "Important Rules" block (``memctrl.backbones.prompts.IMPORTANT_RULES``) follows EmbodiedBench's guidelines;
+* the "Important Rules" block (``memctrl.backbones.prompts.IMPORTANT_RULES``) follows EmbodiedBench's guidelines
+  (``important_rules=False`` leaves EmbodiedBench's system prompt alone);
 * the action history is the memory: only the steps the gate kept, each ``Step {env step}, action id {id}, {name},
   env feedback: {feedback}`` (EmbodiedBench numbers every executed step 0, 1, 2, ...; a kept step keeps its env
   step, so the gaps show what was dropped; a kept step whose plan held no valid action reads ``no valid action``);
@@ -18,8 +19,10 @@ What the paper changes (section "MLLM Prompts & Decoder Modifications"), and wha
 * the user turn opens with EmbodiedBench's system prompt and the instruction (:func:`eb_episode_text`, the same at
   every step of an episode, so ``HFBackbone`` reuses its KV cache), then ``prompts.observation_header`` and the
   current image, then the history and EmbodiedBench's closing sentences. The memory head's embedding is pooled up
-  to the end of the current image, so :func:`eb_embed_messages` is this prompt's prefix (EmbodiedBench puts the
-  image first and its whole text after it);
+  to the end of the current image, so :func:`eb_embed_messages` is this prompt's prefix. EmbodiedBench puts the
+  image first and its whole text after it; ``image_first=True`` does too, and the embedding is then pooled up to
+  the end of the episode text and the observation's description (:func:`eb_span_text`, whose last token
+  ``HFBackbone`` finds), so it still reads ``(O_c, I)`` and nothing of the memory;
 * ``context_images`` shows the images of the last kept observations (EmbodiedBench's ``multistep`` shows the last
   k steps' images, kept or not).
 
@@ -35,7 +38,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from memctrl.backbones.prompts import IMPORTANT_RULES, ChatPrompt, observation_header
+from memctrl.backbones.prompts import HEADER_START, IMPORTANT_RULES, ChatPrompt, observation_header
 from memctrl.memory import MemoryEntry
 
 EB_PROMPT_ENVS = ("eb_alfred", "eb_habitat")
@@ -103,8 +106,10 @@ def eb_system_prompt(
     eval_set: str = "base",
     n_shots: int = EB_N_SHOTS,
     first_step: bool = True,
+    important_rules: bool = True,
 ) -> str:
-    """EmbodiedBench's formatted system prompt followed by the paper's Important Rules.
+    """EmbodiedBench's formatted system prompt followed by the paper's Important Rules (``important_rules=False``:
+    EmbodiedBench's alone).
 
     ``first_step`` picks EmbodiedBench's example heading: ``## Task Execution Example {i}:`` on the first planner
     call of an episode, ``## Task Execution Example  {i}:`` (two spaces) once there is a history.
@@ -118,7 +123,7 @@ def eb_system_prompt(
     heading = "## Task Execution Example {}: \n {}" if first_step else "## Task Execution Example  {}: \n {}"
     examples = "\n\n".join(heading.format(i, x) for i, x in enumerate(eb_examples(env, eval_set)[:n_shots]))
     system = eb_prompt_data(env)["system_prompt"].format(len(action_names) - 1, actions, examples)
-    return system + "\n" + IMPORTANT_RULES
+    return system + "\n" + IMPORTANT_RULES if important_rules else system
 
 
 def eb_episode_text(
@@ -129,10 +134,12 @@ def eb_episode_text(
     eval_set: str = "base",
     n_shots: int = EB_N_SHOTS,
     first_step: bool = True,
+    important_rules: bool = True,
 ) -> str:
     """The prompt's opening, the same at every step of an episode (with a history, ``first_step=False``, from the
     second step on): :func:`eb_system_prompt` and the instruction."""
-    system = eb_system_prompt(env, action_names, eval_set=eval_set, n_shots=n_shots, first_step=first_step)
+    system = eb_system_prompt(env, action_names, eval_set=eval_set, n_shots=n_shots, first_step=first_step,
+                              important_rules=important_rules)  # fmt: skip
     return system + f"\n\n## Now the human instruction is: {instruction.rstrip('.')}."
 
 
@@ -145,15 +152,49 @@ def eb_embed_messages(
     env: Literal["eb_alfred", "eb_habitat"],
     eval_set: str | None = None,
     n_shots: int = EB_N_SHOTS,
+    important_rules: bool = True,
+    image_first: bool = False,
 ) -> ChatPrompt:
     """The prefix of :func:`eb_action_messages` the embedding is pooled over: the episode text, the header and the
-    current image. ``context`` is read only for whether it is empty (EmbodiedBench's example headings differ)."""
+    current image. ``context`` is read only for whether it is empty (EmbodiedBench's example headings differ).
+
+    With ``image_first`` it is the image, :func:`eb_span_text` (what the embedding pools, after the image) and the
+    first sentence that follows it in the acting prompt, so that the span's last token tokenizes alike in both
+    (a tokenizer may merge the span's last character with the characters after it).
+    """
     eval_set = observation.get("eval_set", "base") if eval_set is None else eval_set
+    if image_first:
+        span = eb_span_text(observation, instruction, context, action_names, env=env, eval_set=eval_set,
+                            n_shots=n_shots, important_rules=important_rules)  # fmt: skip
+        after = HISTORY_HEADER if context else "\n" + FIRST_STEP.format(last=len(action_names) - 1).lstrip()
+        content = [{"type": "image"}, {"type": "text", "text": span + after}]
+        return [{"role": "user", "content": content}], [observation["head_rgb"]]
     text = eb_episode_text(env, instruction, action_names, eval_set=eval_set, n_shots=n_shots,
-                           first_step=not context)  # fmt: skip
+                           first_step=not context, important_rules=important_rules)  # fmt: skip
     # One text item: Gemma's chat template trims each item, which would glue the instruction to the header.
     content = [{"type": "text", "text": text + observation_header(observation, instruction)}, {"type": "image"}]
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
+
+
+def eb_span_text(
+    observation: dict[str, Any],
+    instruction: str,
+    context: Sequence[MemoryEntry],
+    action_names: Sequence[str],
+    *,
+    env: Literal["eb_alfred", "eb_habitat"],
+    eval_set: str | None = None,
+    n_shots: int = EB_N_SHOTS,
+    important_rules: bool = True,
+) -> str:
+    """The text that opens the image-first prompt (``image_first=True``), whose end ends the embedding's span: the
+    episode text, then the observation's description if it has one (``## Current observation: ...``; the
+    EmbodiedBench adapters' is empty, so this is EmbodiedBench's own text)."""
+    eval_set = observation.get("eval_set", "base") if eval_set is None else eval_set
+    text = eb_episode_text(env, instruction, action_names, eval_set=eval_set, n_shots=n_shots,
+                           first_step=not context, important_rules=important_rules)  # fmt: skip
+    description = observation.get("description")
+    return text + f"{HEADER_START} observation: {description}" if description else text
 
 
 def eb_history(context: Sequence[MemoryEntry], action_names: Sequence[str]) -> str:
@@ -180,6 +221,8 @@ def eb_action_messages(
     n_shots: int = EB_N_SHOTS,
     context_images: int = 0,
     json_template: bool = True,
+    important_rules: bool = True,
+    image_first: bool = False,
 ) -> tuple[list[dict[str, Any]], list[Any]]:
     """EmbodiedBench's acting prompt ``M_a(O_c, I, c)`` as one user turn, and its images.
 
@@ -196,11 +239,15 @@ def eb_action_messages(
         n_shots: in-context examples shown (EmbodiedBench's ``n_shots``).
         context_images: also show the images of the last ``k`` kept observations; 0 shows none.
         json_template: append EmbodiedBench's JSON description (for a model served without a JSON schema).
+        important_rules: put the paper's Important Rules after EmbodiedBench's guidelines.
+        image_first: the current image before all text, as EmbodiedBench sends it; the header then only
+            describes the observation (:func:`eb_span_text`).
 
     Returns:
         ``(messages, images)`` as ``prompts.action_messages``: the content is ``[episode text and header, current
-        image, history and closing (or history, context images with their step labels, closing)]``, images are
-        ``[O_c's image, context images oldest first]``.
+        image, history and closing (or history, context images with their step labels, closing)]``
+        (``image_first``: ``[current image, episode text, description, history and closing in one item, ...]``),
+        images are ``[O_c's image, context images oldest first]``.
 
     Examples:
         >>> messages, images = eb_action_messages(obs, "Put a mug in the sink", [], names, env="eb_alfred")  # doctest: +SKIP
@@ -221,7 +268,7 @@ def eb_action_messages(
     if json_template:
         closing += EB_JSON_TEMPLATE
     content = eb_embed_messages(observation, instruction, context, action_names, env=env, eval_set=eval_set,
-                                n_shots=n_shots)[0][0]["content"]  # fmt: skip
+                                n_shots=n_shots, important_rules=important_rules)[0][0]["content"]  # fmt: skip
     shown = list(context[-context_images:]) if context_images and context else []
     if shown:
         # Chat templates join adjacent items with no separator, so each text item carries its own newlines.
@@ -233,5 +280,9 @@ def eb_action_messages(
     else:
         # EB's history opens with its own "\n\n The action history:"; its first-step request with a space.
         content.append({"type": "text", "text": text + closing if context else "\n" + closing.lstrip()})
+    if image_first:  # [text and header, image, rest, ...] -> [image, text and description + rest, ...]
+        span = eb_span_text(observation, instruction, context, action_names, env=env, eval_set=eval_set,
+                            n_shots=n_shots, important_rules=important_rules)  # fmt: skip
+        content = [{"type": "image"}, {"type": "text", "text": span + content[2]["text"]}, *content[3:]]
     images = [observation["head_rgb"]] + [entry.observation["head_rgb"] for entry in shown]
     return [{"role": "user", "content": content}], images

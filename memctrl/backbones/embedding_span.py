@@ -13,6 +13,10 @@ embeddings, -1 the final normed layer) over a span that starts at the prompt's f
   (the compact prompt always does; the full one moves it there, ``prompts.action_messages(memory_first=True)``),
   so μ reads ``(O_c, I, c)`` and can tell what is already kept. The span's end is found by tokenizing the
   templated prompt up to the memory's last character (a second tokenization, no second forward).
+
+EmbodiedBench's image-first prompt (``image_first=True``) has all its text after the image, so there the
+``"observation"`` span ends after the image, at the end of the episode text and the observation's description
+(:func:`span_ends`): still ``(O_c, I)``, and nothing that the memory changes.
 """
 
 from __future__ import annotations
@@ -56,6 +60,37 @@ def context_ends(
     padding = attention_mask.shape[1] - attention_mask.sum(dim=1)  # (B,)
     device = attention_mask.device
     return (padding + prefix["attention_mask"].sum(dim=1).to(device) - 1).to(device)
+
+
+def span_ends(
+    processor: Any,
+    texts: list[str],
+    spans: list[str],
+    images: list[list[Image.Image]],
+    input_ids: torch.Tensor,
+    attention_mask: torch.Tensor,
+) -> torch.Tensor:
+    """``(B,)`` positions, in the left-padded ``(B, L)`` batch, of each row's last token that lies wholly in its
+    templated prompt (``texts``) up to the end of ``spans[i]`` (the image-first prompt's opening text).
+
+    The prompt is cut after the span and tokenized with the current image (``images``, one per row); the span is
+    the run of its leading tokens that equal the row's. A token the tokenizer merged across the span's end is left
+    out, so the span is the same in any two prompts whose text after it starts alike
+    (``eb_prompts.eb_embed_messages`` keeps the acting prompt's next sentence for that).
+    """
+    padding = attention_mask.shape[1] - attention_mask.sum(dim=1)  # (B,)
+    ends = []
+    for row, (text, span, row_images) in enumerate(zip(texts, spans, images, strict=True)):
+        if (cut := text.find(span)) < 0:
+            raise RuntimeError(
+                "the chat template dropped the prompt's opening text, where the embedding ends"
+            )
+        alone = processor(text=[text[: cut + len(span)]], images=[row_images], add_special_tokens=False)
+        alone = list(alone["input_ids"][0])
+        real = input_ids[row][attention_mask[row].bool()].tolist()
+        same = next((i for i, (a, b) in enumerate(zip(alone, real, strict=False)) if a != b), len(alone))
+        ends.append(int(padding[row]) + same - 1)
+    return torch.tensor(ends, device=attention_mask.device)
 
 
 def pool_span(

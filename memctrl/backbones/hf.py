@@ -23,7 +23,10 @@ has only the image for what it sees now.
 counts the tokens actually prefilled (each prefix once), ``prompt_tokens_presented`` every prompt token.
 
 Decoding is greedy (EmbodiedBench runs local models at temperature 0), so batched and one-at-a-time calls give
-the same responses up to floating-point ties.
+the same responses up to floating-point ties. ``json_schema=True`` also decodes as EmbodiedBench does: every
+acting response is held to its JSON schema (json_schema.py, a logits processor given to both ``generate`` calls);
+the keep question's answer stays free. ``important_rules`` and ``image_first`` shape the EmbodiedBench prompts
+(eb_prompts.py); with the image first the embedding ends at the end of the text after it (embedding_span.py).
 """
 
 from __future__ import annotations
@@ -34,13 +37,14 @@ from typing import Any
 import numpy as np
 import torch
 from PIL import Image
-from transformers import AutoModelForImageTextToText, AutoProcessor, GenerationConfig
+from transformers import AutoModelForImageTextToText, AutoProcessor, GenerationConfig, LogitsProcessorList
 
 from memctrl.backbones import attention, prompts
 from memctrl.backbones.decoding import parse_yes_no
-from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS, eb_action_messages, eb_embed_messages
-from memctrl.backbones.embedding_span import context_ends, pool_span
+from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS, eb_action_messages, eb_embed_messages, eb_span_text
+from memctrl.backbones.embedding_span import context_ends, pool_span, span_ends
 from memctrl.backbones.hf_options import DTYPES, HF_KEYS, HFOptions, load_model_config
+from memctrl.backbones.json_schema import SchemaConstraint
 from memctrl.backbones.prefix_cache import CachedBatch, PrefixCache
 from memctrl.memory import MemoryEntry
 
@@ -82,6 +86,8 @@ class HFBackbone:
         self.prompt_tokens_presented = 0
         self.describe_observation = opts.describe_observation
         self.embedding_span = opts.embedding_span
+        # EmbodiedBench's prompts' options (hf_options.py checks that only they are given them).
+        self.eb_options = {"important_rules": opts.important_rules, "image_first": opts.image_first}
 
         config = load_model_config(model, opts.trust_remote_code)
         text_config = config.get_text_config()
@@ -125,6 +131,12 @@ class HFBackbone:
         self._pad_id = pad if pad is not None else self._eos_ids[0]
         self.prefix_cache = (
             PrefixCache(self.model, self.processor.tokenizer, embedding_layer) if opts.prefix_cache else None
+        )
+        # EmbodiedBench's JSON schema compiled for this tokenizer (json_schema.py); None: free text.
+        self.schema = (
+            SchemaConstraint(self.processor.tokenizer, text_config.vocab_size, self._eos_ids)
+            if opts.json_schema
+            else None
         )
 
     @classmethod
@@ -178,9 +190,9 @@ class HFBackbone:
             contexts = [()] * len(observations)
         if action_names is None:
             action_names = [None] * len(observations)
-        rows = zip(observations, instructions, contexts, action_names, strict=True)
+        rows = list(zip(observations, instructions, contexts, action_names, strict=True))
         if self.prompt in EB_PROMPT_ENVS:
-            chats = [eb_embed_messages(obs, instr, ctx, names, env=self.prompt)
+            chats = [eb_embed_messages(obs, instr, ctx, names, env=self.prompt, **self.eb_options)
                      for obs, instr, ctx, names in rows]  # fmt: skip
         else:
             chats = [
@@ -190,7 +202,7 @@ class HFBackbone:
                 )
                 for obs, instr, ctx, names in rows
             ]  # fmt: skip
-        return self._run(chats, instructions, max_new_tokens=0)[1]
+        return self._run(chats, instructions, max_new_tokens=0, spans=self._spans(rows))[1]
 
     def act(
         self,
@@ -222,16 +234,19 @@ class HFBackbone:
                 f"batch sizes differ: {len(observations)} observations, {len(instructions)} instructions, "
                 f"{len(contexts)} contexts, {len(action_names)} action lists"
             )
-        rows = zip(observations, instructions, contexts, action_names, strict=True)
+        rows = list(zip(observations, instructions, contexts, action_names, strict=True))
         if self.prompt in EB_PROMPT_ENVS:
-            chats = [eb_action_messages(obs, instr, ctx, names, env=self.prompt, context_images=self.context_images)
+            # EmbodiedBench describes its JSON in the prompt only to a model served without the schema.
+            chats = [eb_action_messages(obs, instr, ctx, names, env=self.prompt, context_images=self.context_images,
+                                        json_template=self.schema is None, **self.eb_options)
                      for obs, instr, ctx, names in rows]  # fmt: skip
         else:
             chats = [prompts.action_messages(obs, instr, ctx, names, context_images=self.context_images,
                                              style=self.prompt, describe_observation=self.describe_observation,
                                              memory_first=self.embeds_context)
                      for obs, instr, ctx, names in rows]  # fmt: skip
-        return self._run(chats, instructions, max_new_tokens=self.max_new_tokens)
+        return self._run(chats, instructions, max_new_tokens=self.max_new_tokens, spans=self._spans(rows),
+                         constrained=True)  # fmt: skip
 
     def should_keep(
         self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
@@ -264,6 +279,15 @@ class HFBackbone:
 
     # --- one prefill, then generation from its cache -----------------------------------------------------------
 
+    def _spans(self, rows: Sequence[tuple]) -> list[str] | None:
+        """The text each row's embedding pools up to, where it is not the current image's end: the image-first
+        EmbodiedBench prompt's episode text and description (``image_first``); else None."""
+        if not self.eb_options["image_first"]:
+            return None
+        important_rules = self.eb_options["important_rules"]
+        return [eb_span_text(obs, instr, ctx, names, env=self.prompt, important_rules=important_rules)
+                for obs, instr, ctx, names in rows]  # fmt: skip
+
     def _run(
         self,
         chats: list[prompts.ChatPrompt],
@@ -271,15 +295,26 @@ class HFBackbone:
         max_new_tokens: int,
         *,
         pool: bool = True,
+        spans: list[str] | None = None,
+        constrained: bool = False,
     ) -> tuple[list[str], torch.Tensor]:
         """Responses of up to ``max_new_tokens`` tokens (0: none) and the ``(B, D)`` embeddings (``pool=False``:
-        the keep question, whose span the embedding span does not describe, pools the current image)."""
+        the keep question, whose span the embedding span does not describe, pools the current image). ``spans``:
+        each row's embedding ends with that text (:meth:`_spans`). ``constrained``: an acting response, held to
+        the JSON schema with ``json_schema``."""
         texts = self._template(chats)
         inputs = self._encode(chats, texts)
         ends = None
-        if pool and self.embeds_context:
+        if pool and (self.embeds_context or spans is not None):
             images = [[self._image(arrays[0])] for _, arrays in chats]
-            ends = context_ends(self.processor, chats, texts, images, inputs["attention_mask"])
+            if spans is None:
+                ends = context_ends(self.processor, chats, texts, images, inputs["attention_mask"])
+            else:
+                ends = span_ends(
+                    self.processor, texts, spans, images, inputs["input_ids"], inputs["attention_mask"]
+                )
+        # One processor for both generate calls: it reads token 1 from the second call's input_ids.
+        schema = LogitsProcessorList([self.schema.processor()]) if constrained and self.schema else None
         prompt_len = inputs["input_ids"].shape[1]
         reused = self._cached_prefixes(chats, instructions, texts, inputs)
         mask = inputs["attention_mask"]
@@ -290,6 +325,7 @@ class HFBackbone:
                 **inputs,
                 **({"cache": reused.cache} if reused else {}),
                 generation_config=self._generation_config(1, prefill=True),
+                logits_processor=schema,
             )
             # (B, L - C, D): the hidden states at embedding_layer of the positions not taken from the cache.
             hidden = prefill.hidden_states[0][self.embedding_layer]
@@ -305,6 +341,7 @@ class HFBackbone:
                     attention_mask=torch.cat([mask, mask.new_ones(mask.shape[0], 1)], dim=1),
                     cache=cache,
                     generation_config=self._generation_config(max_new_tokens - 1),
+                    logits_processor=schema,
                 )
                 tokens = rest[:, prompt_len:]  # (B, T)
         texts = [self._decode(row) for row in tokens] if max_new_tokens else [""] * len(chats)

@@ -14,6 +14,7 @@ from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_
 
 from memctrl.backbones.compact_prompts import COMPACT_STYLES
 from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS
+from memctrl.backbones.json_schema import import_xgrammar
 from memctrl.backbones.prompts import PROMPT_STYLES
 
 DTYPES: dict[str, torch.dtype | str] = {
@@ -56,6 +57,16 @@ class HFOptions:
         embedding_span: ``"observation"`` pools up to the current image (``(O_c, I)``, the paper's), ``"context"``
             up to the end of the memory (``(O_c, I, c)``); both from the one prefill.
         prefix_cache: reuse each episode's prompt prefix KV across its steps (prefix_cache.py); the same outputs.
+        json_schema: constrain every acting response to EmbodiedBench's JSON schema, as EmbodiedBench decodes local
+            models (json_schema.py; needs xgrammar, ``pip install 'memctrl[json]'``). The EmbodiedBench prompts
+            then leave out their JSON description, as EmbodiedBench does for a model served with the schema.
+            Off: free text, read by action name all the same (the paper's decoder, decoding.py).
+        important_rules: the EmbodiedBench prompts show the paper's Important Rules after EmbodiedBench's
+            guidelines; ``False`` shows EmbodiedBench's system prompt alone.
+        image_first: the EmbodiedBench prompts put the current image before all text, as EmbodiedBench sends
+            it (the embedding then pools up to the end of the episode text, eb_prompts.eb_span_text); ``False``:
+            episode text, header, then the image (the paper's layout, whose episode text ``prefix_cache``
+            reuses).
     """
 
     model: str
@@ -72,6 +83,9 @@ class HFOptions:
     describe_observation: bool = True
     embedding_span: Literal["observation", "context"] = "observation"
     prefix_cache: bool = True
+    json_schema: bool = False
+    important_rules: bool = True
+    image_first: bool = False
 
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:
@@ -95,6 +109,24 @@ class HFOptions:
             raise ValueError(
                 f"context_images needs prompt='full'; the {self.prompt} prompt shows no context images"
             )
+        if self.prompt not in EB_PROMPT_ENVS and (not self.important_rules or self.image_first):
+            option = "image_first=true" if self.image_first else "important_rules=false"
+            raise ValueError(
+                f"{option} is an option of EmbodiedBench's own prompt: it needs prompt in {EB_PROMPT_ENVS}, "
+                f"got prompt={self.prompt!r}"
+            )
+        if self.json_schema and self.prompt in COMPACT_STYLES:
+            raise ValueError(
+                f"json_schema=true constrains responses to EmbodiedBench's JSON, which the {self.prompt} prompt "
+                f"does not ask for; valid prompts with it: {('full', *EB_PROMPT_ENVS)}"
+            )
+        if self.image_first and self.prefix_cache:
+            raise ValueError(
+                "image_first=true puts the image before the episode text, so no prompt prefix stays the same "
+                "through an episode: set prefix_cache=false"
+            )
+        if self.json_schema:
+            import_xgrammar()  # at start-up: a missing library names the extra to install
         if self.image_size < 1:
             raise ValueError(f"image_size must be a positive number of pixels, got {self.image_size}")
         # transformers' attention functions, with attention.py's sdpa_unpadded among them
