@@ -29,6 +29,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
 from memctrl.backbones import decode_plan
+from memctrl.envs.babyai import BabyAIEBEnv
 from memctrl.envs.memory_env import EMPTY_PLAN
 from memctrl.factories import make_backbone, make_embodied_env
 from memctrl.labels import changes_unseen
@@ -39,7 +40,7 @@ Gate = Callable[[Any, dict, str, list, str, dict], bool]  # (planner, obs, instr
 
 
 def _changes_unseen(action: str, info: dict) -> bool:
-    return changes_unseen({"valid": bool(info["last_action_success"]), "action": action})
+    return changes_unseen({"valid": bool(info["last_action_success"]), "action": action}, BabyAIEBEnv.unseen_effect)
 
 
 GATES: dict[str, Gate] = {

@@ -228,6 +228,7 @@ def collect_expert_episodes(
         labels = {"paper": paper_labels(steps, success)}
         if "hindsight" in label_rules:
             labels["hindsight"] = hindsight_labels(steps, instruction, action_target=env.action_target,
+                                                   unseen_effect=getattr(env, "unseen_effect", None),
                                                    horizon=horizon)  # fmt: skip
         for rule in label_rules:
             if rule != label_rules[0] and not backbone.embeds_context:

@@ -14,7 +14,9 @@ adapters share (EmbodiedBench's own, old-gym style):
   and ``number_of_episodes``.
 
 (Expert collection, ``collectors.expert``, also reads ``last_observation``, and the hindsight label rule the
-env's ``action_target(action)``; both are here too.)
+env's ``action_target(action)``; both are here too. An env may also name the actions whose effect no later view
+shows with ``unseen_effect(action) -> bool``, which the ``rule`` gate and the hindsight rule keep; BabyAI-EB's are
+passing a door and putting an object down. This env has none, so it leaves it out.)
 
 ``ColourCorridorEnv``: a ball of one of three colours lies at the start of a corridor of 2 to 5 cells; at its end
 are three doors in a random order, and the task is the door of the ball's colour. ``CueAgent``, a rule agent

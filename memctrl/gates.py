@@ -23,22 +23,30 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from memctrl.heads import MemoryHead, make_memory_actor
-from memctrl.labels import UNSEEN_EFFECT_SKILLS
+from memctrl.labels import UnseenEffect
 from memctrl.memory import MemoryEntry
 
 GATES = ("none", "complete", "simple", "head", "random", "random_first", "novelty", "rule")
 
 
-def keep_rule(observation: dict[str, Any], context: Sequence[MemoryEntry], action: str, *, first: bool) -> bool:
+def keep_rule(
+    observation: dict[str, Any],
+    context: Sequence[MemoryEntry],
+    action: str,
+    *,
+    first: bool,
+    unseen_effect: UnseenEffect | None = None,
+) -> bool:
     """Keep the first step, any view showing an object that no context entry shows, and any step whose effect
-    later views will not show (passing a door, putting something down).
+    later views will not show (the env's ``unseen_effect``: in BabyAI-EB, passing a door or putting something
+    down; an env without one has no such steps).
 
     It reads only what the agent is given: the view's ``objects`` (what its description lists), the context it
     holds and the action it proposes.
     """
     shown = {obj["name"] for entry in context for obj in entry.observation.get("objects", ())}
     new = any(obj["name"] not in shown for obj in observation.get("objects", ()))
-    return first or new or action.startswith(UNSEEN_EFFECT_SKILLS)
+    return first or new or (unseen_effect is not None and unseen_effect(action))
 
 
 class _Constant(nn.Module):

@@ -48,10 +48,14 @@ def test_hindsight_labels_see_only_the_context_the_labels_built_and_keep_unseen_
         _step(["blue key"], "put down the object in hand", True),  # kept: the ball's entry leaves the horizon
         _step(["red ball"], "navigate to the red ball", True),  # so the ball is new to memory again
     ]
-    hindsight = hindsight_labels(steps, "go to the red ball", action_target=BabyAIEBEnv.action_target, horizon=2)
+    env = {"action_target": BabyAIEBEnv.action_target, "unseen_effect": BabyAIEBEnv.unseen_effect}
+    hindsight = hindsight_labels(steps, "go to the red ball", **env, horizon=2)
     assert hindsight == [1.0, 1.0, 0.0, 0.0, 1.0, 1.0]
-    unlimited = hindsight_labels(steps, "go to the red ball", action_target=BabyAIEBEnv.action_target)
+    unlimited = hindsight_labels(steps, "go to the red ball", **env)
     assert unlimited == [1.0, 1.0, 0.0, 0.0, 1.0, 0.0]
+    # An env that names no unseen-effect actions (EmbodiedBench's adapters): passing the door is not kept for it.
+    generic = hindsight_labels(steps, "go to the red ball", action_target=BabyAIEBEnv.action_target, horizon=2)
+    assert generic[1] == 0.0
 
 
 def test_the_hindsight_rule_is_refused_for_an_env_that_cannot_name_targets():

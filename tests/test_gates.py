@@ -23,12 +23,15 @@ def _entry(*names: str) -> MemoryEntry:
 
 def test_keep_rule_keeps_the_start_new_objects_and_unseen_changes_only():
     context = [_entry("red ball", "grey door")]
+    babyai = {"first": False, "unseen_effect": BabyAIEBEnv.unseen_effect}
     assert keep_rule(_obs(), [], "turn left", first=True)  # the first step
-    assert keep_rule(_obs("red ball", "blue key"), context, "turn left", first=False)  # the key is new
-    assert not keep_rule(_obs("red ball"), context, "turn left", first=False)  # nothing new
-    assert keep_rule(_obs("red ball"), context, "go through the grey door", first=False)  # later views won't show it
-    assert keep_rule(_obs(), context, "put down the object in hand", first=False)
-    assert not keep_rule(_obs(), context, "pick up the red ball", first=False)
+    assert keep_rule(_obs("red ball", "blue key"), context, "turn left", **babyai)  # the key is new
+    assert not keep_rule(_obs("red ball"), context, "turn left", **babyai)  # nothing new
+    assert keep_rule(_obs("red ball"), context, "go through the grey door", **babyai)  # later views won't show it
+    assert keep_rule(_obs(), context, "put down the object in hand", **babyai)
+    assert not keep_rule(_obs(), context, "pick up the red ball", **babyai)
+    # The core holds no env's skills: without the env's unseen_effect, no action counts as unseen.
+    assert not keep_rule(_obs(), context, "put down the object in hand", first=False)
 
 
 def test_random_first_always_keeps_the_first_step_and_otherwise_keeps_at_its_rate():

@@ -94,8 +94,8 @@ def test_the_restart_stage_a_damaged_artifact_names_remakes_it(run):
 def test_a_resumed_unfinished_stage_with_changed_settings_is_refused_naming_the_key(tmp_path, monkeypatch):
     real = memctrl.pipeline.train_offline_head
 
-    def killed_after_the_first_head(cfg, backbone, run, logger, name):
-        real(cfg, backbone, run, logger, name)
+    def killed_after_the_first_head(cfg, backbone, run, logger, name, **kwargs):
+        real(cfg, backbone, run, logger, name, **kwargs)
         raise KeyboardInterrupt  # as a kill between the two offline heads
 
     monkeypatch.setattr(memctrl.pipeline, "train_offline_head", killed_after_the_first_head)
@@ -118,11 +118,11 @@ def test_an_expert_buffer_never_mixes_settings(tmp_path, monkeypatch):
     real = memctrl.pipeline.collect_expert_chunk
     calls = []
 
-    def killed_after_two_chunks(*args):
+    def killed_after_two_chunks(*args, **kwargs):
         if len(calls) == 2:
             raise KeyboardInterrupt
         calls.append(args)
-        real(*args)
+        real(*args, **kwargs)
 
     monkeypatch.setattr(memctrl.pipeline, "collect_expert_chunk", killed_after_two_chunks)
     with pytest.raises(KeyboardInterrupt):

@@ -283,7 +283,8 @@ class MemoryControlEnv(EnvBase):
             plan = decode_plan(responses[row], actions[row])
             self._actions[k] = plan[0] if plan else EMPTY_PLAN
             self._rule_keep[k] = float(keep_rule(observations[row], contexts[row], self._actions[k],
-                                                 first=bool(self._first_step[k])))  # fmt: skip
+                                                 first=bool(self._first_step[k]),
+                                                 unseen_effect=getattr(self.envs[k], "unseen_effect", None)))  # fmt: skip
         if self.ask_agent_keep:  # μ_Simple: one more batched agent call, asking whether to keep
             keeps = self.backbone.should_keep_batch(observations, instructions, contexts)
             for k, keep in zip(indices, keeps, strict=True):

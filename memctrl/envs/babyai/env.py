@@ -68,6 +68,7 @@ from PIL import Image
 from memctrl.envs.babyai.instructions import OBJECT_TYPES
 from memctrl.envs.babyai.skills import (
     PICKABLE,
+    UNSEEN_EFFECT_SKILLS,
     SkillError,
     SkillPlanner,
     manhattan,
@@ -186,6 +187,12 @@ class BabyAIEBEnv:
         """The object an action names (``"navigate to the red ball"`` → ``"red ball"``), if any: what the
         hindsight label rule (``memctrl.labels``) reads."""
         return parse_skill(action)[1]
+
+    @staticmethod
+    def unseen_effect(action: str) -> bool:
+        """Whether the action's effect is one no later view shows (passing a door, putting an object down), so
+        that memory is its only record: what the ``rule`` gate and the hindsight label rule read."""
+        return action.startswith(UNSEEN_EFFECT_SKILLS)
 
     def reset(self, episode_index: int | None = None) -> dict[str, Any]:
         """Start an episode: ``episode_index``, or the next one in order (wrapping around) when ``None``."""

@@ -20,6 +20,8 @@ from minigrid.core.world_object import WorldObj
 
 PICKABLE = ("ball", "box", "key")
 SKILL_KINDS = ("navigate to", "pick up", "put down", "open", "turn left", "turn right", "go through")
+# Skills whose effect no later view shows (a door passed, an object put down): memory is their only record.
+UNSEEN_EFFECT_SKILLS = ("go through the ", "put down")
 _SKILL = re.compile(r"^(" + "|".join(SKILL_KINDS) + r")(?: the (\w+ \w+)| the object in hand)?$")
 _DIRS = [tuple(int(c) for c in v) for v in DIR_TO_VEC]  # minigrid order: 0 east, 1 south, 2 west, 3 north
 
