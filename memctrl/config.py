@@ -7,6 +7,7 @@ from typing import Any
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from memctrl.branching import BRANCHES
+from memctrl.envs.memory_env import CONTROL_LOOPS
 from memctrl.errors import ConfigError
 from memctrl.factories import BACKBONE_KINDS, ENV_KINDS, EXPERT_KINDS
 from memctrl.labels import LABEL_RULES
@@ -15,6 +16,9 @@ from memctrl.stages import STAGES, offline_heads, pipeline_stages, stage_heads, 
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "")
 WEIGHTINGS = ("priority", "loss")
+# `subsets=all`: EmbodiedBench's six subsets, which its headline average covers; the paper reports five. The paper's
+# five come first, in the default's order, so each keeps the seeds (and numbers) it has in a five-subset run.
+ALL_SUBSETS = ("base", "common_sense", "complex_instruction", "spatial", "long_horizon", "visual_appearance")
 
 
 def _choice(value: Any, valid: tuple | list, name: str) -> None:
@@ -39,6 +43,23 @@ def resolve_methods(cfg: DictConfig) -> DictConfig:
     return cfg
 
 
+def subset_names(cfg: DictConfig) -> list[str]:
+    """``subsets`` as a list: ``all`` is :data:`ALL_SUBSETS`; a written list is taken as it is."""
+    if isinstance(cfg.subsets, str):
+        if cfg.subsets != "all":
+            raise ConfigError(f"subsets={cfg.subsets!r} is not valid; choose all (EmbodiedBench's six: "
+                              f"{list(ALL_SUBSETS)}) or a list, e.g. 'subsets=[base,long_horizon]'")  # fmt: skip
+        return list(ALL_SUBSETS)
+    return list(cfg.subsets)
+
+
+def resolve_subsets(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with ``subsets: all`` replaced by the list it stands for (``train`` and ``evaluate`` call it, so every
+    stage records, and ``config.yaml`` holds, the subsets themselves)."""
+    cfg.subsets = subset_names(cfg)
+    return cfg
+
+
 def restart_stages(cfg: DictConfig) -> list[str]:
     """The stages ``restart_stage`` names: none, one (``restart_stage=online``) or several
     (``'restart_stage=[expert,online]'``)."""
@@ -52,16 +73,29 @@ def validate_config(cfg: DictConfig) -> None:
     """Raise ``ConfigError`` on any unknown choice or impossible value, naming the valid ones."""
     from losses.reinforce import BASELINES
     from memctrl.envs.babyai import EVAL_EPISODES, SUBSETS
+    from memctrl.envs.embodiedbench_base import EVAL_SETS
 
     stages = pipeline_stages(cfg)
     _choice(cfg.stage, ("all", *stages), "stage")
     for name in restart_stages(cfg):
         _choice(name, stages, "restart_stage")
     _choice(cfg.env.kind, ENV_KINDS, "env.kind")
+    _choice(cfg.env.loop, CONTROL_LOOPS, "env.loop")
     _choice(cfg.backbone.kind, BACKBONE_KINDS, "backbone.kind")
     _choice(cfg.expert.kind, EXPERT_KINDS, "expert.kind")
     _choice(cfg.logger.backend, LOGGER_BACKENDS, "logger.backend")
     babyai = cfg.env.kind == "babyai_eb"
+    subsets, valid_subsets = subset_names(cfg), SUBSETS if babyai else EVAL_SETS
+    for subset in subsets:
+        if subset not in valid_subsets:
+            hint = "; subsets=all (EmbodiedBench's six) needs env=eb_alfred or env=eb_habitat" if babyai else ""
+            raise ConfigError(f"subsets has {subset!r}, which env={cfg.env.kind} does not have; valid: "
+                              f"{list(valid_subsets)}{hint}")  # fmt: skip
+    if len(set(subsets)) < len(subsets):
+        raise ConfigError(f"subsets={subsets} names a subset twice; name each once")
+    if not babyai and not isinstance(cfg.env.train_on_eval, bool):
+        raise ConfigError(f"env.train_on_eval must be true (the paper's protocol: heads train on the eval episodes) "
+                          f"or false (on episodes no eval subset holds), got {cfg.env.train_on_eval!r}")  # fmt: skip
     if cfg.backbone.kind == "planner" and not babyai:
         raise ConfigError(f"backbone=planner reads BabyAI-EB's symbols; with env={cfg.env.kind} use backbone=hf")
     if cfg.expert.kind == "oracle" and not babyai:
@@ -111,11 +145,11 @@ def validate_config(cfg: DictConfig) -> None:
     group, num_envs = cfg.online.group_size, cfg.env.num_envs
     if not isinstance(group, int) or group < 1 or num_envs % group:
         raise ConfigError(f"online.group_size={group!r} must be a positive int dividing env.num_envs={num_envs}")
-    if group > 1 and num_envs // group < len(cfg.subsets):
+    if group > 1 and num_envs // group < len(subsets):
         raise ConfigError(
             f"online.group_size={group} with env.num_envs={num_envs} gives {num_envs // group} groups of envs, "
-            f"fewer than the {len(cfg.subsets)} subsets (each group plays one subset): raise env.num_envs to "
-            f"{group * len(cfg.subsets)} or more"
+            f"fewer than the {len(subsets)} subsets (each group plays one subset): raise env.num_envs to "
+            f"{group * len(subsets)} or more"
         )
     if cfg.online.baseline == "loo" and group < 2:
         raise ConfigError("online.baseline=loo compares rollouts of one episode: set online.group_size >= 2")
@@ -125,8 +159,6 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.collector.num_workers < 1:
         raise ConfigError(f"collector.num_workers must be >= 1, got {cfg.collector.num_workers}")
 
-    for subset in cfg.subsets:
-        _choice(subset, SUBSETS, "subsets[...]")
     _choice(cfg.eval.split, ("eval", "val") if babyai else ("eval",), "eval.split")
     if babyai and not 1 <= cfg.eval.episodes <= EVAL_EPISODES:
         raise ConfigError(

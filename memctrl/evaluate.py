@@ -15,7 +15,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig
 
-from memctrl.config import resolve_methods, validate_config
+from memctrl.config import resolve_methods, resolve_subsets, validate_config
 from memctrl.errors import run_cli
 from memctrl.evaluation import CACHE_BLOCKS, evaluate_methods
 from memctrl.rundir import RunDir, RunLock, RunState, StaleStageError, differences
@@ -31,7 +31,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     checks the files of every finished stage first, as ``train`` does. Settings that change what is measured
     (``eval.*``, ``memory.horizon``, the backbone, the env, the reward, the seed) may differ."""
     validate_config(resolve_own_agent(cfg))
-    resolve_methods(cfg)
+    resolve_subsets(resolve_methods(cfg))
     run = RunDir(cfg.output_dir)
     with RunLock(run.root):
         state = RunState(run.root)

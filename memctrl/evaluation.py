@@ -9,7 +9,9 @@ plays BabyAI-EB's held-out validation split (into ``runs/x/evaluate_val/``). The
 Each method's summary is cached in ``<output_dir>/eval/<split>_<horizon>/<method>.json`` under a key made of
 everything that can change it (:func:`cache_key`): the gate and its head file's content hash, the backbone, env,
 memory, reward and eval settings, the seed and the split. A cached summary is reused only when its key matches;
-otherwise the method is evaluated again and the file replaced.
+otherwise the method is evaluated again and the file replaced. Its episodes are written in EmbodiedBench's format
+and layout beside it, ``running/<env>/<model>_<method>/<eval_set>/results/`` (``RunDir.eb_results``, with
+EmbodiedBench's subset names), where EmbodiedBench's own summarizer reads them.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from memctrl.backbones.base import Backbone
 from memctrl.checkpoint import CheckpointError, atomic_write_text, file_digest
 from memctrl.envs.eb_results import summarize_results, write_episode_result
+from memctrl.envs.embodiedbench import eb_subset_name
 from memctrl.envs.memory_env import MemoryControlEnv
 from memctrl.factories import log_metrics, make_backbone, make_memory_env, make_method_gate
 from memctrl.gates import rate_after_first
@@ -38,7 +41,7 @@ from memctrl.methods import METHODS, evaluation_order
 from memctrl.metrics import EpisodeRecord, paired_comparisons, summarize
 from memctrl.parallel import run_jobs
 from memctrl.progress import StageProgress
-from memctrl.report import write_results
+from memctrl.report import training_protocol, write_results
 from memctrl.rundir import RunDir, RunState
 
 log = logging.getLogger(__name__)
@@ -74,6 +77,7 @@ def evaluate_methods(
         results["paired"] = paired
     if sweep:
         results["sweep"] = sweep
+    results["protocol"] = training_protocol(cfg.env)  # what the heads trained on: held-out or the paper's
     results["config"] = OmegaConf.to_container(cfg, resolve=True)
     # What produced the heads (each training stage's settings, from state.json) and these numbers.
     results["trained_with"] = {name: record["config"] for name, record in RunState(run.root).stages.items()
@@ -107,8 +111,8 @@ def _evaluate(
     the episodes played (a cached method's at once).
 
     A method evaluated again gets a new result directory whole: its EmbodiedBench-format episodes are written into
-    ``.<method>.partial`` and moved into place when the method finishes, so no episode file or summary of an earlier
-    evaluation survives beside the new ones."""
+    ``.<model>_<method>.partial`` beside ``RunDir.eb_results`` and moved into place when the method finishes, so no
+    episode file or summary of an earlier evaluation survives beside the new ones."""
     tag = "unlimited" if cfg.memory.horizon is None else f"h{cfg.memory.horizon}"
     tag = tag if cfg.eval.split == "eval" else f"{cfg.eval.split}_{tag}"
     out: dict[str, dict] = {}
@@ -116,14 +120,17 @@ def _evaluate(
         keep_rate = control_keep_rate(method, out)
         key = cache_key(cfg, method, keep_rate)
         path = run.eval_cache(tag) / f"{method}.json"
+        final = run.eb_results(tag, cfg.env.kind, eb_model_name(cfg.backbone), method)
         cached = _read_cached(path)
-        if cached is not None and cached.get("key") == key:
+        # A summary goes with its episode files: one without them (an older layout's run) is evaluated again.
+        if cached is not None and cached.get("key") == key and final.is_dir():
             out[method] = cached["summary"]
             bar.update(len(cfg.subsets) * cfg.eval.episodes)
             continue
         if cached is not None:
-            log.info("re-evaluating %s: %s was computed with other settings or another head", method, path)
-        staging, final = path.parent / f".{method}.partial", path.parent / method
+            log.info("re-evaluating %s: %s was computed with other settings or another head, or its episode "
+                     "files are not at %s", method, path, final)  # fmt: skip
+        staging = final.with_name(f".{final.name}.partial")
         shutil.rmtree(staging, ignore_errors=True)  # a killed evaluation's leftovers
         if cfg.collector.num_workers > 1:
             jobs = [(method, keep_rate, [subset], staging) for subset in cfg.subsets]
@@ -138,6 +145,12 @@ def _evaluate(
         os.replace(staging, final)
         atomic_write_text(path, json.dumps({"key": key, "summary": out[method]}))
     return {m: out[m] for m in methods}
+
+
+def eb_model_name(backbone: Any) -> str:
+    """The ``<model>`` of EmbodiedBench's ``running/eb_<env>/<model>_<exp_name>``: the model's name after its last
+    ``/`` (its evaluators' ``model_name.split('/')[-1]``), or ``planner`` for BabyAI-EB's stand-in."""
+    return Path(str(backbone.model)).name if backbone.kind == "hf" else backbone.kind
 
 
 def control_keep_rate(method: str, summaries: dict[str, dict]) -> float | None:
@@ -193,7 +206,8 @@ def evaluate_gate(
     The horizon is ``cfg.memory.horizon``. Each episode index is counted once; sub-episodes that wrap past the
     last index are dropped. The backbone is reseeded per subset, so every gate meets the same random numbers.
     With ``results_dir``, every episode is also written in EmbodiedBench's own format,
-    ``<results_dir>/<subset>/results/episode_{i}_final_res.json``, with a ``summary.json`` per subset.
+    ``<results_dir>/<eval_set>/results/episode_{i}_final_res.json`` (``eval_set``: EmbodiedBench's name of the
+    subset, ``eb_subset_name``), with a ``summary.json`` per subset.
     """
     records: list[EpisodeRecord] = []
     for subset in subsets:
@@ -208,7 +222,8 @@ def evaluate_gate(
                 f"eval.episodes={num_episodes} but the {subset!r} {cfg.eval.split} split holds {available} episodes; "
                 f"choose eval.episodes in [1, {available}]"
             )
-        subset_dir = None if results_dir is None else results_dir / subset / "results"
+        eval_set = eb_subset_name(cfg.env.kind, subset)
+        subset_dir = None if results_dir is None else results_dir / eval_set / "results"
         records.extend(play_episodes(env, gate, subset, num_episodes, on_episode=on_episode,
                                      results_dir=subset_dir))  # fmt: skip
         if subset_dir is not None:

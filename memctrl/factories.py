@@ -52,7 +52,8 @@ def needs_images(cfg: DictConfig) -> bool:
 
 def make_embodied_env(cfg: Any, *, eval_set: str, split: str, render: bool = False) -> Any:
     """One embodied env for subset ``eval_set`` of ``split`` from the ``env:`` block; ``render``: BabyAI-EB draws
-    ``head_rgb`` (EmbodiedBench's simulators always do)."""
+    ``head_rgb`` (EmbodiedBench's simulators always do). On an EmbodiedBench env, ``env.train_on_eval`` (the
+    paper's protocol) makes the train split play the eval episodes."""
     if cfg.kind == "babyai_eb":
         from memctrl.envs.babyai import BabyAIEBEnv
 
@@ -60,6 +61,7 @@ def make_embodied_env(cfg: Any, *, eval_set: str, split: str, render: bool = Fal
     if cfg.kind in ("eb_alfred", "eb_habitat"):
         from memctrl.envs.embodiedbench import make_embodiedbench_env
 
+        split = "eval" if split == "train" and cfg.train_on_eval else split
         return make_embodiedbench_env(cfg.kind, eval_set=eval_set, split=split, resolution=cfg.resolution,
                                       empty_plan=cfg.empty_plan, step_retries=cfg.step_retries,
                                       retry_delay_s=cfg.retry_delay_s)  # fmt: skip
@@ -81,7 +83,8 @@ def make_memory_env(
     render: bool | None = None,
     wrap: Callable[[Any], Any] | None = None,
 ) -> MemoryControlEnv:
-    """``MemoryControlEnv`` from a composed config (``env``, ``backbone``, ``memory``, ``reward``).
+    """``MemoryControlEnv`` from a composed config (``env``, ``backbone``, ``memory``, ``reward``); ``env.loop``
+    says when the agent is asked for a plan (``MemoryControlEnv``'s ``loop``).
 
     Args:
         cfg: the run's config.
@@ -119,6 +122,7 @@ def make_memory_env(
         success_weight=cfg.reward.success_weight,
         valid_weight=cfg.reward.valid_weight,
         valid_offset=cfg.reward.valid_offset,
+        loop=cfg.env.loop,
         seed=cfg.seed if seed is None else seed,
     )
 

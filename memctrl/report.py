@@ -10,7 +10,19 @@ from typing import Any
 from memctrl.checkpoint import atomic_write_text
 
 SHORT = {"base": "Base", "common_sense": "Common", "complex_instruction": "Complex", "spatial": "Spatial",
-         "long_horizon": "Long"}  # fmt: skip
+         "long_horizon": "Long", "visual_appearance": "Visual"}  # fmt: skip
+# What the heads were trained on, by results.json's "protocol" (``training_protocol``).
+PROTOCOLS = {
+    "held_out": "the heads trained on train episodes that no eval subset holds",
+    "paper": "the heads trained on the eval episodes they are scored on (env.train_on_eval=true, as in the paper): "
+    "not a held-out estimate",
+}
+
+
+def training_protocol(env: Any) -> str:
+    """``"paper"`` when an EmbodiedBench run's heads trained on the eval episodes (``env.train_on_eval``), else
+    ``"held_out"`` (BabyAI-EB always trains on its own train split)."""
+    return "paper" if env["kind"] != "babyai_eb" and env["train_on_eval"] else "held_out"
 
 
 def results_table(methods: dict[str, dict], subsets: Sequence[str]) -> str:
@@ -82,7 +94,9 @@ def write_results(results: dict[str, Any], output_dir: Path, subsets: Sequence[s
     """Write ``results.json`` and ``results.md`` (plus ``sweep.png`` when there is a sweep)."""
     atomic_write_text(output_dir / "results.json", json.dumps(results, indent=2))  # never half a file
     split = results.get("config", {}).get("eval", {}).get("split", "eval")
-    text = ["# MemCtrl results", "", f"Success (%) on the {split} split, kept % of steps, invalid actions per episode,",
+    protocol = results["protocol"]
+    text = ["# MemCtrl results", "", f"Protocol: **{protocol}**, {PROTOCOLS[protocol]}.", "",
+            f"Success (%) on the {split} split, kept % of steps, invalid actions per episode,",
             "and W = success · (1 − kept%/100) (%).", "", results_table(results["methods"], subsets)]  # fmt: skip
     if "paired" in results:
         text += ["", "## Paired differences (success points, the same episodes, 95% CI)", "",

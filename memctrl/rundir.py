@@ -30,7 +30,12 @@ LOCK_FILE = "run.lock"
 STATE_FILE = "state.json"
 # Keys added after runs were recorded, with the value that does what those runs did: a finished stage recorded
 # without one reads as having run with that value, so such a run directory is still reused.
-ADDED_KEYS: dict[str, Any] = {"online.algorithm": "reinforce"}
+# (EmbodiedBench runs recorded before env.train_on_eval trained on the eval episodes: theirs reads as true.)
+ADDED_KEYS: dict[str, Any] = {
+    "online.algorithm": "reinforce",
+    "env.loop": "memctrl",
+    "env.train_on_eval": True,
+}
 
 
 class RunDir:
@@ -39,7 +44,7 @@ class RunDir:
     Layout (README, "What a run writes"): ``config.yaml``, ``state.json``, ``run.lock``, ``agent/`` and
     ``pretrain/`` (an own-agent run), ``expert/`` (``chunks/``, ``buffer/``, ``texts.jsonl``, ``stats.json``,
     ``cache/``), ``checkpoints/<head>.pt``, ``heads/<head>/``, ``counterfactual/``, ``eval/<tag>/`` (each method's
-    cached summary and its EmbodiedBench-format episodes), ``results.{json,md}``, ``sweep.png``, ``logs/``,
+    cached summary, and its EmbodiedBench-format episodes under ``running/``), ``results.{json,md}``, ``sweep.png``, ``logs/``,
     ``plots/`` and ``evaluate[_<split>]/`` (``memctrl.evaluate``'s report).
     """
 
@@ -105,6 +110,12 @@ class RunDir:
 
     def eval_cache(self, tag: str) -> Path:
         return self.root / "eval" / tag
+
+    def eb_results(self, tag: str, env: str, model: str, method: str) -> Path:
+        """A method's EmbodiedBench-format results, ``eval/<tag>/running/<env>/<model>_<method>``: EmbodiedBench's
+        own ``running/eb_<env>/<model>_<exp_name>`` layout, whose ``<eval_set>/results/`` its summarizer reads
+        (``evaluator/summarize_result.py`` names each file by what follows ``running/`` in its path)."""
+        return self.eval_cache(tag) / "running" / env / f"{model}_{method}"
 
     @property
     def logs(self) -> Path:

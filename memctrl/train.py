@@ -45,7 +45,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from memctrl.checkpoint import atomic_write_text
-from memctrl.config import resolve_methods, restart_stages, validate_config
+from memctrl.config import resolve_methods, resolve_subsets, restart_stages, validate_config
 from memctrl.errors import ConfigError, run_cli
 from memctrl.factories import log_metrics, make_backbone, make_logger
 from memctrl.pipeline import stage_seed
@@ -69,7 +69,7 @@ def train(cfg: DictConfig, *, backbone: Any = None) -> dict[str, Any]:
             one process only: worker processes build theirs from the config).
     """
     validate_config(resolve_own_agent(cfg))
-    resolve_methods(cfg)
+    resolve_subsets(resolve_methods(cfg))
     if backbone is not None and cfg.collector.num_workers > 1:
         raise ConfigError(
             "train(cfg, backbone=...) runs the given agent in this process only, and collector.num_workers > 1 "

@@ -15,6 +15,9 @@ was set, as ``habitat.Env`` does). Habitat's iterator orders episodes as habitat
 EmbodiedBench's too: importing either env module imports ``embodiedbench.main``, which links ``data`` into the
 working directory, and ``EBHabEnv.__init__`` clears Hydra's global state, then calls (the double of)
 ``habitat.get_config``, which registers habitat's Hydra search-path plugin and sets Hydra's version base.
+ALFRED's episodes are the entries of its split file (``task``, ``repeat_idx``, ``instruction``), each played from
+its trajectory file, as ``utils.load_task_json`` finds it; Habitat's ``train_validation.pickle`` (shipped beside the
+subsets, not in ``ValidEvalSets``) holds ``HABITAT_TRAIN_TASKS``, every subset's pickle ``HABITAT_TASKS``.
 ``step_failures`` makes the next ``step`` calls raise, as a Unity or habitat-sim crash does (after the step
 counter moved, as in EmbodiedBench).
 
@@ -27,6 +30,7 @@ trajectories, Habitat pickles and scene assets).
 from __future__ import annotations
 
 import importlib
+import json
 import pickle
 import sys
 import time
@@ -55,7 +59,8 @@ ALFRED_GLOBAL_ACTIONS = [
     "find a Apple", "find a Fridge", "find a Cabinet", "pick up the Apple", "put down the object in hand",
     "drop the object in hand", "open the Fridge", "close the Fridge", "open the Cabinet", "close the Cabinet",
 ]  # fmt: skip
-# Per episode: instruction, goal sequence, and the scene's extra instances (ALFRED appends actions for them).
+# Per episode of every subset of splits.json: instruction, goal sequence, and the scene's extra instances (ALFRED
+# appends actions for them). Episode i is a trajectory of its own, ALFRED_TRAJECTORIES[i], with one annotation.
 ALFRED_TASKS = [
     ("Put an apple in the fridge.", ["find a Apple", "pick up the Apple", "find a Fridge", "open the Fridge",
                                      "put down the object in hand"], ["Cabinet_2"]),
@@ -64,6 +69,23 @@ ALFRED_TASKS = [
      ["Cabinet_2", "Cabinet_3"]),
     ("Pick up an apple.", ["find a Apple", "pick up the Apple"], []),
 ]  # fmt: skip
+ALFRED_TRAJECTORIES = [
+    "pick_and_place_simple-Apple-None-Fridge-1/trial_T20190001_000001_000001",
+    "pick_and_place_simple-Apple-None-Cabinet-2/trial_T20190002_000002_000002",
+    "pick_and_place_simple-Apple-None-None-3/trial_T20190003_000003_000003",
+]
+# ALFRED trajectories under json_2.1.0 that no subset of splits.json plays (EmbodiedBench's folder holds 240 such at
+# b247936): per trajectory, its annotations' task_desc (one ann_<k>.json each), the goal and the extra instances.
+ALFRED_TRAIN_TASKS = {
+    "pick_and_place_simple-Apple-None-Cabinet-5/trial_T20190005_000005_000005": (
+        ["Put an apple in a cabinet.", "Store the apple in the cabinet."],
+        ["find a Apple", "pick up the Apple", "find a Cabinet", "open the Cabinet", "put down the object in hand"],
+        [],
+    ),
+    "look_at_obj-None-None-Fridge-4/trial_T20190004_000004_000004": (
+        ["Open the fridge.", "Open the refrigerator door."], ["find a Fridge", "open the Fridge"], ["Cabinet_2"],
+    ),
+}  # fmt: skip
 HABITAT_ACTIONS = [
     "navigate to the sofa", "navigate to the table 1", "navigate to the refrigerator", "pick up the apple",
     "pick up the bowl", "place at the sofa", "place at the table 1", "open the refrigerator",
@@ -80,7 +102,16 @@ HABITAT_TASKS = [
     ("Put the apple on table 1.", ["navigate to the sofa", "pick up the apple", "navigate to the table 1",
                                    "place at the table 1"], "apt_2"),
 ]  # fmt: skip
+# EB-Habitat's train split (datasets/train_validation.pickle, not in ValidEvalSets): instruction, goal, scene.
+HABITAT_TRAIN_TASKS = [
+    ("Move the bowl to the sofa.", ["navigate to the table 1", "pick up the bowl", "navigate to the sofa",
+                                    "place at the sofa"], "apt_3"),
+    ("Pick up the bowl on table 1.", ["navigate to the table 1", "pick up the bowl"], "apt_3"),
+    ("Open the fridge.", ["navigate to the refrigerator", "open the refrigerator"], "apt_4"),
+]  # fmt: skip
 HABITAT_CONFIG_PATH = ""  # EBHabEnv's config/task/language_rearrangement.yaml; set by `install`
+ALFRED_SPLIT_PATH = ""  # EBAlfEnv's data/splits/splits.json; set by `install`
+ALFRED_DATASET_PATH = ""  # EBAlfEnv's data/json_2.1.0; set by `install`
 ALFRED_PREFIXES = (
     "find ",
     "pick up ",
@@ -114,14 +145,22 @@ class _Task:
         return self.done / len(self.goal)
 
 
+def load_task_json(task: dict) -> dict:
+    """``embodiedbench.envs.eb_alfred.utils.load_task_json``: ``json_2.1.0/<task>/pp/ann_<repeat_idx>.json``."""
+    with open(Path(ALFRED_DATASET_PATH, task["task"], "pp", f"ann_{task['repeat_idx']}.json")) as f:
+        return json.load(f)
+
+
 class EBAlfEnv:
-    """``embodiedbench.envs.eb_alfred.EBAlfEnv.EBAlfEnv``."""
+    """``embodiedbench.envs.eb_alfred.EBAlfEnv.EBAlfEnv``: the split file's entries (``task``, ``repeat_idx``,
+    ``instruction``), each played from its trajectory file."""
 
     def __init__(self, eval_set="base", exp_name="", down_sample_ratio=1.0, selected_indexes=(), detection_box=False,
                  resolution=500):  # fmt: skip
         assert eval_set in ALFRED_EVAL_SETS
         self.eval_set, self.resolution, self.selected_indexes = eval_set, resolution, selected_indexes
-        self.dataset = list(range(len(ALFRED_TASKS)))
+        with open(ALFRED_SPLIT_PATH) as f:  # _load_dataset (down_sample_ratio 1)
+            self.dataset = json.load(f)[eval_set]
         if len(selected_indexes):
             self.dataset = [self.dataset[i] for i in selected_indexes]
         self.number_of_episodes = len(self.dataset)
@@ -140,9 +179,10 @@ class EBAlfEnv:
 
     def reset(self):
         assert self._current_episode_num < self.number_of_episodes
-        self._episode = self.dataset[self._current_episode_num]
-        instruction, goal, instances = ALFRED_TASKS[self._episode]
-        self.episode_language_instruction = instruction
+        task = self.dataset[self._current_episode_num]
+        traj = load_task_json(task)  # _reset_controller: the trajectory, with the entry's own instruction
+        self._episode, goal, instances = traj["fake_id"], traj["fake_goal"], traj["fake_instances"]
+        self.episode_language_instruction = task["instruction"]
         self.language_skill_set = list(ALFRED_GLOBAL_ACTIONS)
         for obj in instances:  # generate_additional_action_space()
             self.language_skill_set += [f"find a {obj}", f"open the {obj}", f"close the {obj}"]
@@ -210,14 +250,15 @@ class EBAlfEnv:
 class _GymEnv:
     """``habitat.gym.make_gym_from_config(...)``; ``env.env._env`` is the ``habitat.Env``, as in EBHabEnv."""
 
-    def __init__(self, episodes: list, seed: int) -> None:
+    def __init__(self, episodes: list, seed: int, tasks: list) -> None:
         self.env = SimpleNamespace(env=SimpleNamespace(_env=fake_habitat.HabitatEnv(episodes, seed)))
         self.number_of_episodes = len(episodes)
+        self.tasks = tasks
 
     def reset(self, return_info=False):
         self.episode = self.env.env._env.reset().task
         obs = {"head_rgb": frame(self.resolution, self.episode, 0), "debug_info": None}
-        return (obs, {"lang_goal": HABITAT_TASKS[self.episode][0]}) if return_info else obs
+        return (obs, {"lang_goal": self.tasks[self.episode][0]}) if return_info else obs
 
 
 class EBHabEnv:
@@ -231,13 +272,15 @@ class EBHabEnv:
 
         GlobalHydra.instance().clear()  # EBHabEnv's first line
         self.config = fake_habitat.get_config(HABITAT_CONFIG_PATH)
-        assert eval_set in HABITAT_EVAL_SETS
+        assert eval_set in HABITAT_EVAL_SETS  # the list the EBHabEnv module exports as ValidEvalSets
         type(self).instances += 1
         self.eval_set, self.resolution, self.recording = eval_set, resolution, recording
+        # datasets/<eval_set>.pickle: every subset's holds HABITAT_TASKS, train_validation's HABITAT_TRAIN_TASKS.
+        self.tasks = HABITAT_TRAIN_TASKS if eval_set == "train_validation" else HABITAT_TASKS
         episodes = [SimpleNamespace(episode_id=str(i), scene_id=scene, task=i)
-                    for i, (_, _, scene) in enumerate(HABITAT_TASKS)]  # fmt: skip
+                    for i, (_, _, scene) in enumerate(self.tasks)]  # fmt: skip
         self.dataset = SimpleNamespace(episodes=episodes)
-        self.env = _GymEnv(episodes, self.config.habitat.seed)
+        self.env = _GymEnv(episodes, self.config.habitat.seed, self.tasks)
         self.env.resolution = resolution
         self.number_of_episodes = self.env.number_of_episodes * down_sample_ratio
         self._reset = False
@@ -263,7 +306,7 @@ class EBHabEnv:
         self.episode_language_instruction = info["lang_goal"]
         self.episode_data = self.dataset.episodes[self._current_episode_num]
         self.played.append(self.env.episode)
-        self._task = _Task(HABITAT_TASKS[self.env.episode][1])
+        self._task = _Task(self.tasks[self.env.episode][1])
         self._current_step = 0
         self._cur_invalid_actions = 0
         self._current_episode_num += 1
@@ -326,9 +369,12 @@ PACKAGE_FILES = {
     "envs/eb_alfred/__init__.py": "",
     "envs/eb_habitat/__init__.py": "",
     "envs/eb_alfred/EBAlfEnv.py": (
+        "import os\n\n"
         "import embodiedbench.main  # noqa: F401 (EBAlfEnv imports its logger from there)\n"
         "from tests.fake_embodiedbench import ALFRED_EVAL_SETS as ValidEvalSets, EBAlfEnv  # noqa: F401\n\n"
         "X_DISPLAY = '1'\n"
+        "ALFRED_SPLIT_PATH = os.path.join(os.path.dirname(__file__), 'data/splits/splits.json')\n"
+        "ALFRED_DATASET_PATH = os.path.join(os.path.dirname(__file__), 'data/json_2.1.0')\n"
     ),
     "envs/eb_habitat/EBHabEnv.py": (
         "import embodiedbench.main  # noqa: F401 (EBHabEnv imports its logger from there)\n"
@@ -341,8 +387,10 @@ def install(monkeypatch, root: Path) -> SimpleNamespace:
     """Write the fake ``embodiedbench`` package under ``root``, put it first on ``sys.path``, lay out the files
     the adapters check; ``sys.modules`` forgets every ``embodiedbench`` module after the test.
 
-    ``root`` gets ``embodiedbench/envs/eb_alfred/data/json_2.1.0/``, ``embodiedbench/envs/eb_habitat/datasets/
-    <subset>.pickle``, ``embodiedbench/envs/eb_habitat/data/replica_cad/``, EmbodiedBench's task yaml under
+    ``root`` gets ``embodiedbench/envs/eb_alfred/data/splits/splits.json`` (every subset: ``ALFRED_TASKS``),
+    ``embodiedbench/envs/eb_alfred/data/json_2.1.0/<task>/pp/ann_<k>.json`` (those trajectories and
+    ``ALFRED_TRAIN_TASKS``), ``embodiedbench/envs/eb_habitat/datasets/<subset>.pickle`` and
+    ``train_validation.pickle``, ``embodiedbench/envs/eb_habitat/data/replica_cad/``, EmbodiedBench's task yaml under
     ``embodiedbench/envs/eb_habitat/config/task/``, habitat's config folder ``habitat/config/`` and
     ``tmp/.X11-unix/X1`` (pass ``root / "tmp"`` as the adapter's ``X_TMP_DIR``).
     """
@@ -351,9 +399,26 @@ def install(monkeypatch, root: Path) -> SimpleNamespace:
         (source / name).parent.mkdir(parents=True, exist_ok=True)
         (source / name).write_text(text)
     package = source / "envs"
-    (package / "eb_alfred" / "data" / "json_2.1.0").mkdir(parents=True)
+    alfred_data = package / "eb_alfred" / "data"
+    eval_entries = [{"task": ALFRED_TRAJECTORIES[i], "repeat_idx": 0, "instruction": instruction}
+                    for i, (instruction, _, _) in enumerate(ALFRED_TASKS)]  # fmt: skip
+    (alfred_data / "splits").mkdir(parents=True)
+    splits = {subset: eval_entries for subset in ALFRED_EVAL_SETS}
+    (alfred_data / "splits" / "splits.json").write_text(json.dumps(splits))
+    trajectories = {task: ([instruction], goal, instances) for task, (instruction, goal, instances)
+                    in zip(ALFRED_TRAJECTORIES, ALFRED_TASKS, strict=True)}  # fmt: skip
+    trajectories.update(ALFRED_TRAIN_TASKS)
+    for fake_id, (task, (descs, goal, instances)) in enumerate(trajectories.items()):
+        traj = {"turk_annotations": {"anns": [{"task_desc": d} for d in descs]}, "fake_id": fake_id,
+                "fake_goal": goal, "fake_instances": instances}  # fmt: skip
+        for k in range(len(descs)):
+            path = alfred_data / "json_2.1.0" / task / "pp" / f"ann_{k}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(traj))
+    monkeypatch.setattr(f"{__name__}.ALFRED_SPLIT_PATH", str(alfred_data / "splits" / "splits.json"))
+    monkeypatch.setattr(f"{__name__}.ALFRED_DATASET_PATH", str(alfred_data / "json_2.1.0"))
     (package / "eb_habitat" / "datasets").mkdir(parents=True)
-    for subset in HABITAT_EVAL_SETS:
+    for subset in [*HABITAT_EVAL_SETS, "train_validation"]:
         (package / "eb_habitat" / "datasets" / f"{subset}.pickle").write_bytes(pickle.dumps({"episodes": []}))
     (package / "eb_habitat" / "data" / "replica_cad").mkdir(parents=True)
     task_yaml = package / "eb_habitat" / "config" / "task" / "language_rearrangement.yaml"

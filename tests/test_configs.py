@@ -93,7 +93,7 @@ def test_the_planner_group_holds_exactly_the_keys_the_planner_reads():
         ("logger.backend=mlflow", "logger.backend='mlflow' is not valid"),
         ("eval.methods=[none,rag]", "unknown method 'rag'; valid methods: \\['none'"),
         ("eval.methods=[none,random_rl]", "'random_rl', which copies the keep rate of 'head_rl': add 'head_rl'"),
-        ("subsets=[base,visual_appearance]", "subsets\\[...\\]='visual_appearance' is not valid"),
+        ("subsets=[base,visual_appearance]", "subsets has 'visual_appearance', which env=babyai_eb does not have"),
         ("memory.horizon=0", "a horizon must be a positive int or null"),
         ("expert.p_random=1.5", "expert.p_random must lie in \\[0, 1\\]"),
         ("backbone=hf", "backbone=hf needs backbone.model"),

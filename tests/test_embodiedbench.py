@@ -8,6 +8,7 @@ fidelity fixes each have their own test in ``tests/test_eb_fidelity.py``.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -195,7 +196,7 @@ def test_missing_x_server_names_the_setup_step(eb, tmp_path):
 
 
 def test_missing_alfred_data_names_the_setup_step(eb):
-    (eb.package / "eb_alfred" / "data" / "json_2.1.0").rmdir()
+    shutil.rmtree(eb.package / "eb_alfred" / "data" / "json_2.1.0")
     with pytest.raises(
         EmbodiedBenchSetupError, match=r"at commit b247936 they are part of EmbodiedBench's git tree"
     ):

@@ -147,17 +147,19 @@ def test_restart_stage_is_validated_whole_before_anything_is_deleted(run):
 
 
 def test_reevaluating_a_method_replaces_its_result_directory_whole(run):
-    method_dir = run / "eval" / "h8" / "none"
-    assert {p.name for p in (method_dir / "base" / "results").iterdir()} >= {"episode_3_final_res.json"}
+    def method_dir(method):  # eval/h8/running/babyai_eb/planner_<method>
+        return RunDir(run).eb_results("h8", "babyai_eb", "planner", method)
+
+    assert {p.name for p in (method_dir("none") / "base" / "results").iterdir()} >= {"episode_3_final_res.json"}
     train(toy(run, "eval.episodes=2"))
     results = json.loads((run / "results.json").read_text())
     for method in results["methods"]:
         for subset in ("base", "long_horizon"):
-            episodes = sorted(p.name for p in (run / "eval" / "h8" / method / subset / "results").glob("episode_*"))
+            episodes = sorted(p.name for p in (method_dir(method) / subset / "results").glob("episode_*"))
             assert episodes == ["episode_1_final_res.json", "episode_2_final_res.json"]
-            summary = json.loads((run / "eval" / "h8" / method / subset / "memctrl_summary.json").read_text())
+            summary = json.loads((method_dir(method) / subset / "memctrl_summary.json").read_text())
             assert summary["num_episodes"] == 2
-    assert not list((run / "eval" / "h8").glob(".*.partial"))
+    assert not list(method_dir("none").parent.glob(".*.partial"))
 
 
 def test_memctrl_evaluate_refuses_training_overrides_and_records_what_trained_the_heads(run):

@@ -2,12 +2,13 @@
 # What every EB recipe shares (composed by configs/recipes/eb_<env>_<backbone>.yaml): GPT-4o as the expert, the
 # paper's online RL from scratch, and the evaluation of one EmbodiedBench subset on one simulator.
 # A part, not a recipe: the recipes add the env half (_eb_alfred.yaml or _eb_habitat.yaml) and the backbone.
+# Subsets: the paper's five (configs/default.yaml); `subsets=all` adds visual_appearance, EmbodiedBench's six.
 defaults:
   - override /expert: openai          # GPT-4o (configs/expert/openai.yaml)
 
 expert:
   max_requests: 3000                  # requests per run, retries included
-  episodes_per_subset: 50             # every episode of an EmbodiedBench subset
+  episodes_per_subset: 50             # train-split episodes rolled out per subset, as many as a subset holds
 
 online:
   iterations: 40                      # collector batches

@@ -2,7 +2,10 @@
 # The EB-Habitat half of an EB recipe (composed by configs/recipes/eb_habitat_<backbone>.yaml): the env and
 # EmbodiedBench's own prompt for it.
 # Needs EmbodiedBench + habitat-sim 0.3.0 / habitat-lab v0.3.0 installed into this env, the Habitat pickles
-# (`git lfs pull`) and `data -> <EmbodiedBench>/embodiedbench/envs/eb_habitat/data` in the working directory.
+# (`git lfs pull`; train_validation.pickle is the heads' training split) and the scene assets downloaded into
+# <EmbodiedBench>/embodiedbench/envs/eb_habitat/data, as EmbodiedBench's README says. No `data` link is needed in the
+# working directory: the adapter runs habitat with envs/eb_habitat as its working directory
+# (memctrl/envs/embodiedbench_setup.py).
 #
 # Compute (estimates, not measured here):
 # - simulator: habitat-sim 0.3.0 rendering headless with EGL on the same GPU (about 1-2 GB of GPU memory),

@@ -1,6 +1,8 @@
 # @package _global_
 # MemCtrl on EB-ALFRED with Gemma-3-12B-IT as the frozen agent and GPT-4o as the expert (the paper's run).
 # python -m memctrl.train +recipes=eb_alfred_gemma3_12b
+# Its heads train on episodes no eval subset holds; env.train_on_eval=true trains them on the eval episodes,
+# as the paper did (docs/embodiedbench.md, "Result files, splits and subsets").
 # Composed (defaults below) from the EB-ALFRED half (_eb_alfred.yaml: env, prompt, what it needs, simulator
 # and expert costs), what every EB recipe shares (_eb_common.yaml: expert, online, eval) and the backbone
 # (configs/backbone/gemma3_12b.yaml).

@@ -1,6 +1,8 @@
 # @package _global_
 # MemCtrl on EB-Habitat with Qwen2.5-VL-7B-Instruct as the frozen agent and GPT-4o as the expert (the paper's run).
 # python -m memctrl.train +recipes=eb_habitat_qwen2_5_vl_7b
+# Its heads train on episodes no eval subset holds; env.train_on_eval=true trains them on the eval episodes,
+# as the paper did (docs/embodiedbench.md, "Result files, splits and subsets").
 # Composed (defaults below) from the EB-Habitat half (_eb_habitat.yaml: env, prompt, what it needs, simulator
 # and expert costs), what every EB recipe shares (_eb_common.yaml: expert, online, eval) and the backbone
 # (configs/backbone/qwen2_5_vl_7b.yaml).

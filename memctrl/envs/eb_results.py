@@ -17,8 +17,10 @@ EmbodiedBench adapter returned, with the evaluator's values:
 * the file of episode ``i`` is ``episode_{info["eb_episode"]}`` (``i + 1``, or ``selected_indexes[i] + 1`` for
   ALFRED), EmbodiedBench's name for it.
 
-Two counts mean what MemCtrl's loop makes them: ``planner_steps`` defaults to the number of agent steps (one planner
-call each). An episode the simulator ended by failing (``info["simulator_error"]``) also records that error.
+Two counts mean what MemCtrl's loop makes them: ``planner_steps`` defaults to the steps whose info says
+``planner_call`` (``MemoryControlEnv`` marks each: every step with ``env.loop: memctrl``; with ``eb`` the steps
+that asked the agent for a plan, as EmbodiedBench counts its planner calls); a step info without that key counts as
+one. An episode the simulator ended by failing (``info["simulator_error"]``) also records that error.
 
 ``summarize_results`` writes ``summary.json`` exactly as EmbodiedBench v0 does (the mean ``task_progress``, indent
 4) and MemCtrl's richer summary as ``<subset>/memctrl_summary.json``, one folder up: EmbodiedBench's summarizer
@@ -73,7 +75,8 @@ def episode_result(
             ``episode_elapsed_seconds``.
 
     Keyword Args:
-        planner_steps: planner calls in the episode; defaults to ``len(step_infos)``.
+        planner_steps: planner calls in the episode; defaults to the steps whose info has ``planner_call`` true
+            or no such key.
     """
     if not step_infos:
         raise ValueError("episode_result needs the info of at least one step")
@@ -96,7 +99,8 @@ def episode_result(
         "task_success": 0 if placeholder else float(last["task_success"]),
         "task_progress": 0 if placeholder else float(last["task_progress"]),
         "num_steps": num_steps,
-        "planner_steps": len(step_infos) if planner_steps is None else planner_steps,
+        "planner_steps": (sum(bool(info.get("planner_call", True)) for info in step_infos)
+                          if planner_steps is None else planner_steps),  # fmt: skip
         "planner_output_error": sum(bool(info.get("output_format_error")) for info in step_infos),
         # EmbodiedBench's ratio: invalid plans count in the numerator without an env step, so it can pass 1.
         "num_invalid_action_ratio": num_invalid / num_steps if num_steps > 0 else 0,

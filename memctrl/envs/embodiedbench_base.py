@@ -20,6 +20,7 @@ from memctrl.envs.embodiedbench_setup import (
 log = logging.getLogger(__name__)
 
 EMPTY_PLAN_MODES = ("end", "invalid")
+SPLITS = ("train", "eval")
 # MemCtrl's subset names; ALFRED spells the spatial subset "spatial", Habitat "spatial_relationship".
 EVAL_SETS = ("base", "common_sense", "complex_instruction", "spatial", "visual_appearance", "long_horizon")
 MAX_EPISODE_STEPS = 30  # EmbodiedBench's _max_episode_steps (both simulators)
@@ -53,6 +54,8 @@ class EmbodiedBenchEnv:
         eval_set: the subset, one of ``EVAL_SETS`` (``spatial_relationship`` is accepted for ``spatial``).
 
     Keyword Args:
+        split: ``"eval"``, the subset's episodes, or ``"train"``, the adapter's training episodes, disjoint from
+            every subset's (``EBAlfredAdapter``, ``EBHabitatAdapter``); ``eval_set`` still picks the prompt.
         resolution: height and width of ``head_rgb`` in pixels.
         exp_name: EmbodiedBench's experiment name (its log folder, ``running/<env>/<exp_name>``; the adapters
             never call EmbodiedBench's ``save_*`` methods, so nothing is written there).
@@ -73,6 +76,7 @@ class EmbodiedBenchEnv:
         self,
         eval_set: str = "base",
         *,
+        split: Literal["train", "eval"] = "eval",
         resolution: int = 500,
         exp_name: str = "memctrl",
         empty_plan: Literal["end", "invalid"] = "end",
@@ -85,6 +89,8 @@ class EmbodiedBenchEnv:
             raise TypeError(
                 f"{type(self).__name__} got unknown options {unknown}; valid: {list(self.env_options)}"
             )
+        if split not in SPLITS:
+            raise ValueError(f"split={split!r} is not one of {SPLITS}")
         if empty_plan not in EMPTY_PLAN_MODES:
             raise ValueError(f"empty_plan={empty_plan!r} is not one of {EMPTY_PLAN_MODES}")
         if step_retries < 0 or retry_delay_s < 0:
@@ -93,6 +99,7 @@ class EmbodiedBenchEnv:
             )
         self.eval_set = eval_set
         self.eb_eval_set = self._eb_eval_set(eval_set)
+        self.split = split
         self.resolution = resolution
         self.empty_plan = empty_plan
         self.step_retries = step_retries

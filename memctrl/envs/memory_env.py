@@ -12,10 +12,19 @@ b ∈ {0, 1}. Inside ``_step``, for every sub-episode:
 4. the reward is ``paper_reward``: R = w_r · r + w_v · 1[a valid] (the paper's R = r + 1[a ∈ A]).
 
 Then one batched ``act_and_embed`` over the still-running sub-episodes gives the next observations' responses and
-embeddings, so a real MLLM runs one prefill per env step for both a and μ's input. Two more observation keys let
-the baselines be plain policies: ``max_similarity`` (cosine similarity of the embedding to the closest kept
-entry, for the novelty gate), ``agent_keep`` (the agent's own yes/no, for μ_Simple; computed only when
-``ask_agent_keep``), ``rule_keep`` (``memctrl.gates.keep_rule`` on what the agent can know) and ``first_step``. The final observation of an episode carries a zero embedding: nothing reads it (returns are
+embeddings, so a real MLLM runs one prefill per env step for both a and μ's input.
+
+``loop`` says when the agent is asked. ``"memctrl"`` (the default) asks it at every env step and executes the
+first action of its plan. ``"eb"`` is EmbodiedBench's evaluator (``EB_AlfredEvaluator.evaluate``): the plan runs
+open loop, and the agent is asked again only when the plan is used up or an action failed (an unreadable plan is a
+failed step with no env step, so the agent is asked again at once; an empty plan ends the episode). The MDP step
+is the same in both, one action handed to the env, so μ decides b on every executed step's observation and every
+gate works unchanged; while a plan lasts, μ's input comes from ``backbone.embed``, an embed-only call.
+
+Two more observation keys let the baselines be plain policies: ``max_similarity`` (cosine similarity of the
+embedding to the closest kept entry, for the novelty gate), ``agent_keep`` (the agent's own yes/no, for μ_Simple;
+computed only when ``ask_agent_keep``), ``rule_keep`` (``memctrl.gates.keep_rule`` on what the agent can know) and
+``first_step``. The final observation of an episode carries a zero embedding: nothing reads it (returns are
 Monte-Carlo over complete episodes).
 """
 
@@ -37,6 +46,8 @@ from memctrl.gates import keep_rule
 from memctrl.memory import MemoryBank, play_memory_step
 
 EMPTY_PLAN = ""  # handed to the embodied env when no valid action was decoded; the env says what it costs
+# When the agent is asked for a plan: at every env step (MemCtrl's), or as EmbodiedBench's evaluator asks.
+CONTROL_LOOPS = ("memctrl", "eb")
 
 
 def paper_reward(
@@ -80,6 +91,16 @@ class MemoryControlEnv(EnvBase):
             a quarter of the pipeline's CPU time with the planner agent (``benchmarks/pipeline_overhead.py``), and
             nothing learns from it, so online training leaves it out (``collector.text_observation``).
         success_weight, valid_weight, valid_offset: the reward's weights and dense offset (``paper_reward``).
+        loop: when the agent is asked for a plan (``env.loop``). ``"memctrl"``: at every env step; the first
+            action of the plan is executed and the rest dropped. ``"eb"``: as EmbodiedBench's evaluator, each
+            sub-episode executes its plan open loop, one action per MDP step, and the agent is asked (one batched
+            ``act_and_embed`` over those sub-episodes) only at an episode's start, when the plan is used up, and
+            after an action failed (``last_action_success == 0``, an unreadable plan's ``-1`` included). While
+            the plan lasts the agent is not asked; μ still reads the new observation's embedding, from the
+            backbone's embed-only call ``embed(observation, instruction, context, next action)``, one call per
+            sub-episode (``HFBackbone``: one prefill and no generation, against ``act_and_embed``'s prefill
+            plus up to ``max_new_tokens`` of decoding). Each step's info records ``planner_call``, so the result
+            files' ``planner_steps`` counts planner calls, as EmbodiedBench's do.
         seed: seeds the random episode order.
 
     Examples:
@@ -104,10 +125,13 @@ class MemoryControlEnv(EnvBase):
         success_weight: float = 1.0,
         valid_weight: float = 1.0,
         valid_offset: float = 0.0,
+        loop: Literal["memctrl", "eb"] = "memctrl",
         seed: int = 0,
     ) -> None:
         if episodes not in ("sequential", "random"):
             raise ValueError(f"episodes must be 'sequential' or 'random', got {episodes!r}")
+        if loop not in CONTROL_LOOPS:
+            raise ValueError(f"loop={loop!r} is not one of {list(CONTROL_LOOPS)}")
         if not envs:
             raise ValueError("MemoryControlEnv needs at least one embodied env")
         batch = len(envs)
@@ -127,11 +151,16 @@ class MemoryControlEnv(EnvBase):
         self.success_weight = success_weight
         self.valid_weight = valid_weight
         self.valid_offset = valid_offset
+        self.loop = loop
         self._set_seed(seed)
         dim = backbone.embedding_dim
         self._observations: list[dict[str, Any] | None] = [None] * batch
         self._responses: list[str] = [EMPTY_PLAN] * batch
         self._actions: list[str] = [EMPTY_PLAN] * batch  # each response decoded by name, once, in _refresh
+        # loop="eb": the rest of each sub-episode's plan after the action in _actions (always empty with
+        # "memctrl"); and whether that action came from a planner call at this observation.
+        self._plans: list[list[str]] = [[] for _ in envs]
+        self._planned = [True] * batch
         # The current observation of every sub-episode: the embedding as one tensor, the rest as Python lists
         # (per-row writes into tensors cost more than the planner's whole step); _output packs them.
         self._embedding = torch.zeros(batch, dim)  # (B, D)
@@ -183,6 +212,7 @@ class MemoryControlEnv(EnvBase):
             self._observations[k] = self.envs[k].reset(episode_index=index)
             self.banks[k].clear()
             self._kept_units[k] = self._kept_units[k][:0]
+            self._plans[k] = []
             self._infos[k] = []
             self._started[k] = time.perf_counter()
             self._episode_index[k] = index
@@ -203,8 +233,11 @@ class MemoryControlEnv(EnvBase):
                 reasoning=self._responses[k], memory_rule=self.memory_rule, embedding=self._embedding[k].clone(),
             )  # fmt: skip
             elapsed = time.perf_counter() - self._started[k]
-            self._infos[k].append({"episode_elapsed_seconds": elapsed, **info, "reward": float(env_reward)})
+            self._infos[k].append({"episode_elapsed_seconds": elapsed, **info, "reward": float(env_reward),
+                                   "planner_call": self._planned[k]})  # fmt: skip
             valid = float(info["last_action_success"])
+            if not valid:  # EmbodiedBench's evaluator: replan after a failed action (or a -1 plan)
+                self._plans[k] = []
             if kept:
                 self._kept_units[k] = torch.cat([self._kept_units[k], self._unit[k][None]])
             success = float(info["task_success"])
@@ -261,27 +294,53 @@ class MemoryControlEnv(EnvBase):
         return draws[j]
 
     def _refresh(self, indices: Sequence[int]) -> None:
-        """One batched agent call for the sub-episodes in ``indices``: responses, embeddings, gate inputs."""
+        """The next action, embedding and gate inputs of the sub-episodes in ``indices``: one batched agent call
+        for those that need a plan (all of them with ``loop="memctrl"``), the plan's next action and an
+        embed-only call for the others."""
         if not indices:
             return
         observations = [self._observations[k] for k in indices]
         instructions = [self.envs[k].episode_language_instruction for k in indices]
         contexts = [self.banks[k].context() for k in indices]
         actions = [list(self.envs[k].language_skill_set) for k in indices]
+        replan = [row for row, k in enumerate(indices) if not self._plans[k]]
+        follow = [row for row, k in enumerate(indices) if self._plans[k]]  # loop="eb", mid-plan: not asked
+        responses: list[str] = []
         with torch.no_grad():
-            responses, embeddings = self.backbone.act_and_embed(observations, instructions, contexts, actions)
-        embeddings = embeddings.float()
+            if replan:
+                responses, planned = self.backbone.act_and_embed(
+                    [observations[r] for r in replan], [instructions[r] for r in replan],
+                    [contexts[r] for r in replan], [actions[r] for r in replan],
+                )  # fmt: skip
+            followed = []
+            for row in follow:
+                k = indices[row]
+                self._actions[k] = self._plans[k].pop(0)
+                self._planned[k] = False
+                followed.append(self.backbone.embed(observations[row], instructions[row], contexts[row],
+                                                    self._actions[k], action_names=actions[row]))  # fmt: skip
+        for row, response in zip(replan, responses, strict=True):
+            k = indices[row]
+            plan = decode_plan(response, actions[row])
+            self._responses[k] = response  # the reasoning handed to every env step of this plan
+            self._actions[k] = plan[0] if plan else EMPTY_PLAN
+            self._plans[k] = plan[1:] if self.loop == "eb" else []
+            self._planned[k] = True
+        if not follow:
+            embeddings = planned.float()  # (n, D)
+        else:
+            embeddings = torch.empty(len(indices), self.backbone.embedding_dim)  # (n, D)
+            if replan:
+                embeddings[replan] = planned.float()
+            embeddings[follow] = torch.stack(followed).float()
         norms = embeddings.norm(dim=-1, keepdim=True).clamp_min(1e-8)  # (n, 1), one op for all rows
         units = embeddings / norms  # (n, D)
         for row, k in enumerate(indices):
-            self._responses[k] = responses[row]
             self._embedding[k] = embeddings[row]
             self._unit[k] = units[row]
             kept = self._kept_units[k]
             self._max_similarity[k] = float((kept @ units[row]).max()) if kept.shape[0] else -1.0
             self._descriptions[k] = observations[row].get("description", "")
-            plan = decode_plan(responses[row], actions[row])
-            self._actions[k] = plan[0] if plan else EMPTY_PLAN
             self._rule_keep[k] = float(keep_rule(observations[row], contexts[row], self._actions[k],
                                                  first=bool(self._first_step[k]),
                                                  unseen_effect=getattr(self.envs[k], "unseen_effect", None)))  # fmt: skip
