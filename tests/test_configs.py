@@ -14,8 +14,8 @@ from memctrl.errors import ConfigError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PRIMARY = sorted(p.stem for p in CONFIGS.glob("*.yaml") if p.stem != "pretrain_agent")
-# recipes/_*.yaml are parts that the recipes compose, not recipes
-RECIPES = sorted(p.stem for p in (CONFIGS / "recipes").glob("*.yaml") if not p.stem.startswith("_"))
+# The EB recipes (configs/eb_*.yaml, picked with --config-name like every recipe) compose configs/recipes/_*.yaml
+RECIPES = sorted(p.stem for p in CONFIGS.glob("eb_*.yaml"))
 BACKBONES = sorted(p.stem for p in (CONFIGS / "backbone").glob("*.yaml"))
 
 
@@ -31,10 +31,10 @@ def test_every_primary_config_composes_and_validates(name):
 
 @pytest.mark.parametrize("recipe", RECIPES)
 def test_every_recipe_composes_and_its_compute_note_matches_what_it_composes(recipe):
-    cfg = _compose("default", [f"+recipes={recipe}"])
+    cfg = _compose(recipe)
     assert cfg.backbone.kind == "hf" and cfg.backbone.model and cfg.env.kind.startswith("eb_")
     validate_config(cfg)
-    note = (CONFIGS / "recipes" / f"{recipe}.yaml").read_text()
+    note = (CONFIGS / f"{recipe}.yaml").read_text()
     iterations, episodes = map(int, re.search(r"(\d+) iterations x (\d+) episodes", note).groups())
     assert (iterations, episodes) == (cfg.online.iterations, cfg.online.episodes_per_batch)
 
@@ -56,6 +56,19 @@ def test_every_model_file_starts_from_hf_yaml_and_sets_only_what_differs(model):
     own = OmegaConf.load(CONFIGS / "backbone" / f"{model}.yaml")
     assert list(own.pop("defaults")) == ["hf", "_self_"]
     assert set(own) <= set(hf) and all(own[key] != hf[key] for key in own), OmegaConf.to_yaml(own)
+
+
+def test_hf_yaml_sets_every_option_to_hfbackbones_own_default():
+    """One set of defaults: ``HFBackbone(model)`` in Python is ``backbone=hf backbone.model=...`` on the command line."""
+    import dataclasses
+
+    from omegaconf import OmegaConf
+
+    from memctrl.backbones.hf_options import HFOptions
+
+    hf = OmegaConf.to_container(OmegaConf.load(CONFIGS / "backbone" / "hf.yaml"))
+    defaults = {f.name: f.default for f in dataclasses.fields(HFOptions) if f.name != "model"}
+    assert {key: hf[key] for key in defaults} == defaults
 
 
 def test_hf_options_are_the_hfbackbone_constructor_and_from_config_keys(tmp_path):
@@ -109,14 +122,16 @@ def test_the_planner_group_holds_exactly_the_keys_the_planner_reads():
         ("env=eb_alfred", "backbone=planner reads BabyAI-EB's symbols"),
         ("env=eb_alfred backbone=hf backbone.model=DIR", "expert=oracle is BabyAI-EB's"),
         ("env=eb_alfred backbone=hf backbone.model=DIR expert=openai expert.labels=[paper,hindsight]", "expert.labels has hindsight, which needs"),
-        ("+recipes=eb_alfred_qwen2_5_vl_7b eval.split=val", "eval.split='val' is not valid; choose one of \\['eval'\\]"),
-        ("+recipes=eb_alfred_qwen2_5_vl_7b eval.methods=[none,rule]", "method 'rule' reads which objects"),
+        ("--config-name=eb_alfred_qwen2_5_vl_7b eval.split=val", "eval.split='val' is not valid; choose one of \\['eval'\\]"),
+        ("--config-name=eb_alfred_qwen2_5_vl_7b eval.methods=[none,rule]", "method 'rule' reads which objects"),
         ("expert=hf", "expert=hf needs expert.backbone.model"),
     ],
 )  # fmt: skip
 def test_bad_values_fail_naming_the_valid_choices(override, message):
+    words = override.split()
+    name = words.pop(0).removeprefix("--config-name=") if words[0].startswith("--config-name=") else "default"
     with pytest.raises(ConfigError, match=message):
-        validate_config(_compose("default", override.split()))
+        validate_config(_compose(name, words))
 
 
 def test_eval_methods_auto_follows_the_labels_and_the_stages():

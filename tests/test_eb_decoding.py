@@ -184,21 +184,21 @@ def test_json_schema_needs_a_prompt_that_asks_for_embodiedbenchs_json():
 # --- the preset ----------------------------------------------------------------------------------------------------
 
 
-def _compose(overrides: list[str]):
+def _compose(overrides: list[str], name: str = "default"):
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose(config_name="default", overrides=overrides)
+        return compose(config_name=name, overrides=overrides)
 
 
 @pytest.mark.parametrize(
-    "overrides",
+    ("name", "overrides"),
     [
-        ["backbone=hf", "backbone.model=DIR"],
-        ["backbone=qwen2_5_vl_7b"],
-        ["+recipes=eb_alfred_qwen2_5_vl_7b"],
+        ("default", ["backbone=hf", "backbone.model=DIR"]),
+        ("default", ["backbone=qwen2_5_vl_7b"]),
+        ("eb_alfred_qwen2_5_vl_7b", []),
     ],
 )
-def test_the_eb_decoding_preset_sets_embodiedbenchs_settings_over_any_backbone(overrides):
-    plain, eb = _compose(overrides).backbone, _compose([*overrides, "+decoding=eb"]).backbone
+def test_the_eb_decoding_preset_sets_embodiedbenchs_settings_over_any_backbone(name, overrides):
+    plain, eb = _compose(overrides, name).backbone, _compose([*overrides, "+decoding=eb"], name).backbone
     assert (eb.max_new_tokens, eb.image_size, eb.json_schema) == (2048, 500, True)
     assert set(eb) == set(plain) == {"kind", *HF_KEYS}  # the preset sets existing keys only
     changed = {key for key in eb if eb[key] != plain[key]}

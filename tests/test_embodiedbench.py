@@ -33,7 +33,7 @@ INFO_KEYS = {
 }  # fmt: skip
 # The dataset index of EmbodiedBench's Habitat episode i in the double (habitat's shuffle with seed 100, by scene).
 EB_HABITAT_ORDER = [2, 0, 5, 3, 4, 1]
-RECIPES = sorted((Path(__file__).parents[1] / "configs" / "recipes").glob("eb_*.yaml"))
+RECIPES = sorted((Path(__file__).parents[1] / "configs").glob("eb_*.yaml"))
 
 
 @pytest.fixture
@@ -265,8 +265,8 @@ def test_recipe_env_and_expert_blocks_build(eb, recipe, monkeypatch, tmp_path):
     from memctrl.factories import make_expert
     from memctrl.rundir import RunDir
 
-    with initialize_config_dir(config_dir=str(recipe.parents[1]), version_base=None):
-        cfg = compose(config_name="default", overrides=[f"+recipes={recipe.stem}"])
+    with initialize_config_dir(config_dir=str(recipe.parent), version_base=None):
+        cfg = compose(config_name=recipe.stem)
     assert cfg.backbone.kind == "hf" and cfg.backbone.model and cfg.output_dir == f"outputs/{recipe.stem}"
     validate_config(cfg)
     env = make_embodiedbench_env(
@@ -302,7 +302,7 @@ def test_a_recipe_without_embodiedbench_stops_with_one_line_and_no_traceback(tmp
     from tests.tiny_models import tiny_model_dir
 
     model = tiny_model_dir("qwen2_5_vl")
-    cmd = [sys.executable, "-m", "memctrl.train", "+recipes=eb_alfred_qwen2_5_vl_7b", f"backbone.model={model}",
+    cmd = [sys.executable, "-m", "memctrl.train", "--config-name", "eb_alfred_qwen2_5_vl_7b", f"backbone.model={model}",
            "backbone.device=cpu", "backbone.dtype=float32", f"output_dir={tmp_path}", "progress=false"]  # fmt: skip
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=300,

@@ -26,7 +26,7 @@ def test_the_wheel_runs_the_toy_pipeline_from_outside_the_checkout(tmp_path):
     (wheel,) = wheels.glob("memctrl-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     for expected in ("configs/default.yaml", "configs/backbone/hf.yaml", "configs/env/babyai_eb.yaml",
-                     "configs/expert/oracle.yaml", "configs/recipes/eb_alfred_qwen2_5_vl_7b.yaml",
+                     "configs/expert/oracle.yaml", "configs/eb_alfred_qwen2_5_vl_7b.yaml",
                      "collectors/expert.py", "losses/bce.py", "memctrl/train.py",
                      "memctrl/backbones/eb_prompts/eb_alfred.json", "memctrl/agent/shipped/model.safetensors",
                      "memctrl/agent/shipped/PROVENANCE.json", "memctrl/agent/shipped/tokenizer.json"):  # fmt: skip

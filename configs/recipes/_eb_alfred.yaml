@@ -1,5 +1,5 @@
 # @package _global_
-# The EB-ALFRED half of an EB recipe (composed by configs/recipes/eb_alfred_<backbone>.yaml): the env and
+# The EB-ALFRED half of an EB recipe (composed by configs/eb_alfred_<backbone>.yaml): the env and
 # EmbodiedBench's own prompt for it.
 # Needs EmbodiedBench + ai2thor 2.1.0 installed into this env and an X server on :1 (memctrl/envs/embodiedbench.py).
 # The heads' training episodes are the ALFRED trajectories in EmbodiedBench's data/json_2.1.0 that no subset plays.

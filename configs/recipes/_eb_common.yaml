@@ -1,5 +1,5 @@
 # @package _global_
-# What every EB recipe shares (composed by configs/recipes/eb_<env>_<backbone>.yaml): GPT-4o as the expert, the
+# What every EB recipe shares (composed by configs/eb_<env>_<backbone>.yaml): GPT-4o as the expert, the
 # paper's online RL from scratch, and the evaluation of one EmbodiedBench subset on one simulator.
 # A part, not a recipe: the recipes add the env half (_eb_alfred.yaml or _eb_habitat.yaml) and the backbone.
 # Subsets: the paper's five (configs/default.yaml); `subsets=all` adds visual_appearance, EmbodiedBench's six.

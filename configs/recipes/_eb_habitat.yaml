@@ -1,5 +1,5 @@
 # @package _global_
-# The EB-Habitat half of an EB recipe (composed by configs/recipes/eb_habitat_<backbone>.yaml): the env and
+# The EB-Habitat half of an EB recipe (composed by configs/eb_habitat_<backbone>.yaml): the env and
 # EmbodiedBench's own prompt for it.
 # Needs EmbodiedBench + habitat-sim 0.3.0 / habitat-lab v0.3.0 installed into this env, the Habitat pickles
 # (`git lfs pull`; train_validation.pickle is the heads' training split) and the scene assets downloaded into
