@@ -70,15 +70,15 @@ class HFOptions:
     """
 
     model: str
-    dtype: str = "auto"
+    dtype: str = "float32"
     device: str = "cpu"
     attn_implementation: str | None = None
     trust_remote_code: bool = False
     embedding_layer: int = -1
     pooling: Literal["last", "mean"] = "last"
-    max_new_tokens: int = 512
+    max_new_tokens: int = 256
     context_images: int = 0
-    image_size: int = 448
+    image_size: int = 224
     prompt: Literal["full", "compact", "lean", "eb_alfred", "eb_habitat"] = "full"
     describe_observation: bool = True
     embedding_span: Literal["observation", "context"] = "observation"
