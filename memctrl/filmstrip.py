@@ -130,7 +130,7 @@ def play_episode(
     recorder, n = env.envs[0], env.envs[0].number_of_episodes
     if not 0 <= index < n:
         raise ValueError(f"viz.episode={index} is not an eval episode of {subset!r}: valid 0..{n - 1}")
-    env._next_episode = index  # "sequential" plays _next_episode first
+    env.play_from(index)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(MAX_STEPS, policy=policy, break_when_any_done=True)  # (1, T)
     env.close()

@@ -78,6 +78,14 @@ def test_partial_resets_restart_only_finished_sub_episodes():
     assert rollout["episode_index"][0, :, 0].tolist() == [0, 0, 0, 2, 2, 2, 2, 2]
 
 
+def test_play_from_starts_the_sequence_at_a_chosen_episode():
+    env = _env(batch=2, episodes="sequential")
+    env.play_from(2)
+    assert env.reset()["episode_index"].reshape(-1).tolist() == [2, 3]
+    with pytest.raises(ValueError, match="play_from needs episodes='sequential'"):
+        _env(batch=1, episodes="random").play_from(0)
+
+
 def test_one_batched_agent_call_per_step():
     env = _env(batch=3)
     env.reset()

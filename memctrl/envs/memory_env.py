@@ -268,6 +268,13 @@ class MemoryControlEnv(EnvBase):
         )
         return out
 
+    def play_from(self, index: int) -> None:
+        """With ``episodes="sequential"``, the next episode any sub-episode starts is ``index`` (then ``index + 1``,
+        ...): a viewer replays one chosen episode."""
+        if self.episodes != "sequential":
+            raise ValueError(f"play_from needs episodes='sequential'; this env draws {self.episodes!r} episodes")
+        self._next_episode = int(index)
+
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
         self._next_episode = 0
