@@ -98,3 +98,33 @@ def test_the_agent_config_plays_the_shipped_agent_with_the_options_it_was_traine
     trained_for = backbone_options(shipped_agent())
     assert {key: cfg.backbone[key] for key in trained_for} == trained_for
     assert cfg.env.resolution == trained_for["image_size"]
+
+
+def test_shipping_a_warm_restart_keeps_the_provenance_of_the_agent_it_started_from(tmp_path):
+    """``ship`` copies a finished run's agent with its provenance and trace; an agent trained on from another
+    (``pretrain.init_from``) carries that agent's whole provenance as ``parent``, read before the target (which
+    may be that very agent) is replaced."""
+    from omegaconf import OmegaConf
+
+    from memctrl.agent import pretrain
+    from memctrl.agent.shipped import ship
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="pretrain_agent", overrides=["pretrain=toy", "pretrain.val_episodes=0",
+                                                                "pretrain.steps=4"])  # fmt: skip
+    target = tmp_path / "shipped"
+    first = tmp_path / "first"
+    pretrain(cfg.pretrain, first, seed=0, progress=False)
+    OmegaConf.save(cfg, first / "config.yaml")
+    ship(first, commit="a" * 40, command="first", target=target)
+    assert json.loads((target / PROVENANCE).read_text())["parent"] is None
+    cfg.pretrain.init_from = str(target)
+    second = tmp_path / "second"
+    pretrain(cfg.pretrain, second, seed=0, progress=False)
+    OmegaConf.save(cfg, second / "config.yaml")
+    ship(second, commit="b" * 40, command="second", target=target)  # replaces the agent it started from
+    provenance = json.loads((target / PROVENANCE).read_text())
+    assert set(PROVENANCE_FIELDS) <= set(provenance) and provenance["commit"] == "b" * 40
+    assert provenance["parent"]["init_from"] == str(target) and provenance["parent"]["commit"] == "a" * 40
+    assert provenance["parent"]["command"] == "first" and provenance["parent"]["parent"] is None
+    assert json.loads((target / TRACE).read_text())  # the trace of the agent now there

@@ -103,6 +103,11 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
         raise ConfigError(f"{agent} holds no finished agent (no pretrain.json): finish its pretraining first")
     summary = json.loads((agent / "pretrain.json").read_text())
     state = load_checkpoint(run_dir / WORK_DIR / "checkpoint.pt", "pretrain")
+    # A warm restart (pretrain.init_from) keeps the provenance of the agent it started from: read it before the
+    # target, which may be that agent, is replaced.
+    init_from = (_config(run_dir).get("pretrain") or {}).get("init_from")
+    parent_file = Path(init_from) / PROVENANCE if init_from else None
+    parent = json.loads(parent_file.read_text()) if parent_file is not None and parent_file.is_file() else None
     losses = list(state["losses"])
     every = max(1, len(losses) // 100)
     curve = [{"step": s + every, "answer_loss": round(sum(losses[s : s + every]) / every, 4)}
@@ -123,6 +128,8 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
         "learning_curve": {"answer_loss": curve, "val_success_complete_h8": summary.get("val_history", [])},
         "val": val or [],
         "versions": {name: _version(name) for name in ("torch", "transformers", "tokenizers", "memctrl")},
+        # The agent this one was trained from (pretrain.init_from) and its whole provenance; None from scratch.
+        "parent": None if parent is None else {"init_from": init_from, **parent},
     }
     atomic_write_text(staging / PROVENANCE, json.dumps(provenance, indent=1))
     atomic_write_text(staging / TRACE, json.dumps(play_trace(staging), indent=1))
