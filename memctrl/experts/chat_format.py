@@ -13,44 +13,12 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-# EmbodiedBench's vlm_generation_guide as standard JSON Schema: EmbodiedBench writes `"type": "json_object"`,
-# which is not a JSON Schema type and is refused by schema-guided decoders such as vLLM's.
-EB_RESPONSE_SCHEMA: dict[str, Any] = {
-    "type": "object",
-    "properties": {
-        "visual_state_description": {
-            "type": "string",
-            "description": "Description of current state from the visual image",
-        },
-        "reasoning_and_reflection": {
-            "type": "string",
-            "description": "summarize the history of interactions and any available environmental feedback. "
-            "Additionally, provide reasoning as to why the last action or plan failed and did not finish the task",
-        },
-        "language_plan": {
-            "type": "string",
-            "description": "The list of actions to achieve the user instruction. Each action is started by the step "
-            "number and the action name",
-        },
-        "executable_plan": {
-            "type": "array",
-            "description": "A list of actions needed to achieve the user instruction, with each action having an "
-            "action ID and a name. Do not output empty list.",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "action_id": {
-                        "type": "integer",
-                        "description": "The action ID to select from the available actions given by the prompt",
-                    },
-                    "action_name": {"type": "string", "description": "The name of the action"},
-                },
-                "required": ["action_id", "action_name"],
-            },
-        },
-    },
-    "required": ["visual_state_description", "reasoning_and_reflection", "language_plan", "executable_plan"],
-}
+from memctrl.backbones.json_schema import EB_PLAN_SCHEMA
+
+# EmbodiedBench's vlm_generation_guide as standard JSON Schema (one copy, beside the decoder that holds local
+# models to it): EmbodiedBench writes `"type": "json_object"`, which is not a JSON Schema type and is refused by
+# schema-guided decoders such as vLLM's.
+EB_RESPONSE_SCHEMA: dict[str, Any] = EB_PLAN_SCHEMA
 RESPONSE_FORMAT = {
     "type": "json_schema",
     "json_schema": {"name": "embodied_planning", "schema": EB_RESPONSE_SCHEMA},
