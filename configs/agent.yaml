@@ -26,9 +26,9 @@ backbone:
 env:
   resolution: ${backbone.image_size}  # px: render the views at the size the agent was trained on
 
-# Sized to run end to end in 45 min on 2 CPU cores, agent training included (docs/agent.md has the measured run).
-# The default's sizes (120 expert episodes per subset, 30 x 128 REINFORCE episodes, 50 eval episodes per subset)
-# would take hours on a CPU with this agent: its episodes mostly run to the invalid-action limit.
+# Sized to run end to end in about 30 min on 2 CPU cores with the shipped agent (docs/agent.md has the measured
+# runs). The default's sizes (120 expert episodes per subset, 30 x 128 REINFORCE episodes, 50 eval episodes per
+# subset) would take hours on a CPU with this agent: many of its episodes run to the invalid-action limit.
 expert:
   episodes_per_subset: 40             # expert episodes per subset
 online:
@@ -37,9 +37,10 @@ online:
 
 eval:
   episodes: 20                        # eval episodes per subset
-  horizons: [2, 4, null]             # the horizon sweep (h = 8 is the main table's), over sweep_methods only
-  sweep_methods: [complete, rule, head_hindsight]   # none keeps nothing at any horizon; head_rl's columns cost
-                                      # 3.5 min, past the 45-min budget (docs/agent.md)
+  horizons: [4]                       # the horizon sweep (h = 8 is the main table's), over sweep_methods only:
+                                      # h = 4, where gating has the most room (issue 25); with [2, 4, null] the
+                                      # whole run took 37 min on the shared cores (2026-12-20, docs/agent.md)
+  sweep_methods: [complete, rule, head_hindsight]   # none keeps nothing at any horizon
   methods: [none, complete, head_paper, head_rl, random_paper, random_rl, novelty, head_hindsight,
             random_hindsight, rule, random1_paper, random1_hindsight, random1_rl]
                                       # the default's list without simple: this agent was never taught to answer
