@@ -31,7 +31,7 @@ from memctrl.errors import ConfigError
 SHIPPED_DIR = Path(__file__).resolve().parent / "shipped"
 PROVENANCE, TRACE = "PROVENANCE.json", "trace.json"
 PROVENANCE_FIELDS = ("commit", "command", "config", "seed", "steps", "wall_time_min", "machine", "load",
-                     "learning_curve", "val", "versions")  # fmt: skip
+                     "learning_curve", "val", "versions", "parent")  # fmt: skip
 TRACE_EPISODES = 1  # val episodes per subset in trace.json
 TRACE_STEPS = 12  # steps per traced episode
 
