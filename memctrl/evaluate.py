@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from memctrl.config import resolve_methods, resolve_subsets, validate_config
 from memctrl.errors import run_cli
@@ -38,13 +38,17 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         for name in state.stages:
             if name in STAGES and not STAGES[name].cached:
                 state.verify(name)
-                changes = differences(_training_only(state.stages[name]["config"]),
-                                      _training_only(stage_config(cfg, name)))  # fmt: skip
+                trained, here = _training_only(state.stages[name]["config"]), _training_only(stage_config(cfg, name))
+                changes = differences(trained, here)
                 if changes:
+                    # The trained values, as overrides: a run trained with overrides is evaluated with the same ones.
+                    same = " ".join(f"{k}={OmegaConf.to_yaml(v).strip() if isinstance(v, (list, dict)) else v}"
+                                    for k, v in sorted(trained.items()) if here.get(k) != v)  # fmt: skip
                     raise StaleStageError(
                         f"memctrl.evaluate trains nothing, and the finished {name!r} stage in {run.root} trained with "
-                        f"other settings ({changes}). Nothing was changed. Drop those overrides to evaluate what was "
-                        f"trained, or retrain with python -m memctrl.train restart_stage={name} and the new settings"
+                        f"other settings than this command's (trained -> here: {changes}). Nothing was changed. To "
+                        f"evaluate what was trained, give it the settings it trained with ({same}), or retrain with "
+                        f"python -m memctrl.train restart_stage={name} and the new settings"
                     )
         return evaluate_methods(cfg, report_dir=run.report(cfg.eval.split))
 

@@ -164,7 +164,8 @@ def test_reevaluating_a_method_replaces_its_result_directory_whole(run):
 
 def test_memctrl_evaluate_refuses_training_overrides_and_records_what_trained_the_heads(run):
     with pytest.raises(StaleStageError, match=r"memctrl\.evaluate trains nothing.*'offline' stage.*offline\.lr: "
-                                              r"0\.001 -> 0\.01.*Nothing was changed"):  # fmt: skip
+                                              r"0\.001 -> 0\.01.*Nothing was changed.*settings it trained with "
+                                              r"\(offline\.lr=0\.001\)"):  # fmt: skip
         evaluate(toy(run, "offline.lr=0.01"))
     assert not (run / "evaluate").exists()
     evaluate(toy(run, "memory.horizon=4"))  # what is measured may change
