@@ -445,3 +445,15 @@ def install(monkeypatch, root: Path) -> SimpleNamespace:
     importlib.invalidate_caches()
     EBHabEnv.instances = 0
     return SimpleNamespace(package=package, x_tmp_dir=root / "tmp")
+
+
+def install_here(monkeypatch, tmp_path: Path) -> SimpleNamespace:
+    """:func:`install` under ``tmp_path``, the adapters' X socket directory pointed into it, and ``tmp_path`` as the
+    working directory (EmbodiedBench's envs write relative to it): what an EB test needs before building an env."""
+    from memctrl.envs import embodiedbench
+
+    installed = install(monkeypatch, tmp_path)
+    monkeypatch.setattr(embodiedbench, "X_TMP_DIR", str(installed.x_tmp_dir))
+    monkeypatch.chdir(tmp_path)
+    return installed
+

@@ -20,7 +20,6 @@ from hydra import compose, initialize_config_dir
 
 from memctrl.backbones.eb_prompts import HISTORY_STEP, eb_history
 from memctrl.config import validate_config
-from memctrl.envs import embodiedbench
 from memctrl.envs.eb_results import episode_result
 from memctrl.envs.embodiedbench import make_embodiedbench_env
 from memctrl.envs.memory_env import MemoryControlEnv
@@ -64,10 +63,7 @@ SCRIPTS = {
 
 @pytest.fixture
 def eb(monkeypatch, tmp_path):
-    installed = fake.install(monkeypatch, tmp_path)
-    monkeypatch.setattr(embodiedbench, "X_TMP_DIR", str(installed.x_tmp_dir))
-    monkeypatch.chdir(tmp_path)
-    return installed
+    return fake.install_here(monkeypatch, tmp_path)
 
 
 class ScriptedAgent:

@@ -17,7 +17,6 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from memctrl.config import validate_config
-from memctrl.envs import embodiedbench
 from memctrl.envs.eb_results import EB_RESULT_KEYS, episode_result, summarize_results, write_episode_result
 from memctrl.envs.embodiedbench import (
     EBAlfredAdapter,
@@ -38,10 +37,7 @@ RECIPES = sorted((Path(__file__).parents[1] / "configs").glob("eb_*.yaml"))
 
 @pytest.fixture
 def eb(monkeypatch, tmp_path):
-    installed = fake.install(monkeypatch, tmp_path)
-    monkeypatch.setattr(embodiedbench, "X_TMP_DIR", str(installed.x_tmp_dir))
-    monkeypatch.chdir(tmp_path)
-    return installed
+    return fake.install_here(monkeypatch, tmp_path)
 
 
 def test_subset_names_map_to_each_simulators_spelling(eb):
