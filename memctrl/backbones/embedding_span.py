@@ -26,7 +26,7 @@ from typing import Any, Literal
 import torch
 from PIL import Image
 
-from memctrl.backbones.prefix_cache import CachedBatch
+from memctrl.backbones.prefix_cache import CachedBatch, leading_match
 from memctrl.backbones.prompts import ChatPrompt
 
 
@@ -86,9 +86,7 @@ def span_ends(
                 "the chat template dropped the prompt's opening text, where the embedding ends"
             )
         alone = processor(text=[text[: cut + len(span)]], images=[row_images], add_special_tokens=False)
-        alone = list(alone["input_ids"][0])
-        real = input_ids[row][attention_mask[row].bool()].tolist()
-        same = next((i for i, (a, b) in enumerate(zip(alone, real, strict=False)) if a != b), len(alone))
+        same = leading_match(list(alone["input_ids"][0]), input_ids[row][attention_mask[row].bool()])
         ends.append(int(padding[row]) + same - 1)
     return torch.tensor(ends, device=attention_mask.device)
 

@@ -85,12 +85,17 @@ def prefix_lengths(
     lengths = []
     for text, ids, mask in zip(prefix_texts, input_ids, attention_mask, strict=True):
         real = ids[mask.bool()]
-        alone = torch.as_tensor(tokenizer(text, add_special_tokens=False)["input_ids"], dtype=real.dtype)
-        n = min(len(alone), len(real))
-        differ = (alone[:n] != real[:n].cpu()).nonzero()  # the first position where they part
-        same = int(differ[0]) if len(differ) else n
+        same = leading_match(tokenizer(text, add_special_tokens=False)["input_ids"], real)
         lengths.append(min(same, len(real) - 1))  # the prompt's last token is always prefilled (its logits)
     return lengths
+
+
+def leading_match(alone: Sequence[int], real: torch.Tensor) -> int:
+    """How many leading ids of ``alone`` (a text tokenized by itself) equal those of ``real`` (a row's real ids)."""
+    alone = torch.as_tensor(alone, dtype=real.dtype)
+    n = min(len(alone), len(real))
+    differ = (alone[:n] != real[:n].cpu()).nonzero()  # the first position where they part
+    return int(differ[0]) if len(differ) else n
 
 
 class PrefixCache:
