@@ -60,14 +60,27 @@ def load_checkpoint(path: Path, stage: str) -> dict[str, Any]:
         ) from err
 
 
+# Files at least this big (model weights) are hashed once per process and remembered by their identity on disk
+# (path, size, mtime, inode): a stage check over a 15 GB checkpoint then costs one read, not one per method.
+# Smaller files are hashed every time, so a file rewritten within the clock's resolution is never missed.
+MEMO_MIN_BYTES = 64 << 20
+_memo: dict[tuple[str, int, int, int], str] = {}
+
+
 def file_digest(path: Path) -> str | None:
     """The sha256 of a file's content (``None`` if it does not exist)."""
     import hashlib
 
     if not path.is_file():
         return None
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns, stat.st_ino)
+    if key in _memo:
+        return _memo[key]
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
+    if stat.st_size >= MEMO_MIN_BYTES:
+        _memo[key] = digest.hexdigest()
     return digest.hexdigest()

@@ -42,7 +42,7 @@ from memctrl.metrics import EpisodeRecord, paired_comparisons, summarize
 from memctrl.parallel import run_jobs
 from memctrl.progress import StageProgress
 from memctrl.report import training_protocol, write_results
-from memctrl.rundir import RunDir, RunState
+from memctrl.rundir import RunDir, RunState, digest, local_model_dir
 
 log = logging.getLogger(__name__)
 # The config blocks whose values change what an evaluated gate scores.
@@ -98,6 +98,8 @@ def cache_key(cfg: DictConfig, method: str, keep_rate: float | None) -> str:
     parts["eval"] = {key: cfg.eval[key] for key in CACHE_EVAL_KEYS}
     parts["workers"] = cfg.collector.num_workers  # the random controls' draws restart per worker job
     parts["method"] = {"name": method, "gate": spec.gate, "keep_rate": keep_rate}
+    if (model_dir := local_model_dir(cfg.backbone)) is not None:  # the agent's content, not only its path
+        parts["backbone_files"] = digest(model_dir)
     if spec.kind == "head":
         head_dir = RunDir(cfg.output_dir).head(method)
         parts["head"] = {name: file_digest(head_dir / name) for name in ("config.json", "model.safetensors")}

@@ -197,6 +197,15 @@ def digest(path: Path) -> str | None:
     return h.hexdigest()
 
 
+def local_model_dir(backbone: DictConfig) -> Path | None:
+    """The local checkpoint directory an ``hf`` backbone loads (``None`` for a hub id or another kind): what a
+    stage or a cached evaluation records by content (:func:`digest`), since a path says nothing of what is in it."""
+    model = backbone.get("model")
+    if backbone.get("kind") == "hf" and model and Path(model).is_dir():
+        return Path(model)
+    return None
+
+
 def artifact_records(run: RunDir, paths: list[Path]) -> dict[str, dict[str, Any]]:
     """``{relative path: {"size": bytes, "sha256": hex}}`` of every file at or under ``paths`` (absent ones skipped);
     temporary files (``.*.tmp``) left out."""

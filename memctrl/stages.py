@@ -23,7 +23,7 @@ from omegaconf import DictConfig
 
 from memctrl import pipeline
 from memctrl.methods import METHODS, trained_by
-from memctrl.rundir import RunDir, config_values
+from memctrl.rundir import RunDir, config_values, local_model_dir
 
 # The config keys the counterfactual labels depend on ("-key" leaves a key of a block out).
 _COUNTERFACTUAL_KEYS = ("seed", "subsets", "backbone", "env", "-env.num_envs", "memory", "reward", "offline",
@@ -82,6 +82,15 @@ def resolve_own_agent(cfg: DictConfig) -> DictConfig:
     return cfg
 
 
+def backbone_inputs(cfg: DictConfig, run: RunDir) -> dict[str, Path]:
+    """The local checkpoint the backbone loads, as an input of every stage that plays or embeds with it: its
+    content is recorded, so an agent re-shipped in place or another checkpoint at the same path reruns those
+    stages instead of reusing what the old one made. A hub id names no local directory; its revision is the
+    hub's."""
+    model = local_model_dir(cfg.backbone)
+    return {"backbone": model} if model else {}
+
+
 def offline_heads(cfg: DictConfig) -> list[str]:
     """The heads the offline stage trains: one per label rule in ``expert.labels``."""
     return [name for name in trained_by("offline") if METHODS[name].labels in cfg.expert.labels]
@@ -102,10 +111,10 @@ def online_keys(cfg: DictConfig) -> tuple[str, ...]:
 
 def online_inputs(cfg: DictConfig, run: RunDir) -> dict[str, Path]:
     if cfg.online.algorithm == "counterfactual":  # round 0: the counterfactual stage's
-        return {run.relative(run.counterfactual_round(0)): run.counterfactual_round(0)}
+        return {**backbone_inputs(cfg, run), run.relative(run.counterfactual_round(0)): run.counterfactual_round(0)}
     if cfg.online.init != "scratch":
-        return {run.relative(run.head(cfg.online.init)): run.head(cfg.online.init)}
-    return {}
+        return {**backbone_inputs(cfg, run), run.relative(run.head(cfg.online.init)): run.head(cfg.online.init)}
+    return backbone_inputs(cfg, run)
 
 def online_files(cfg: DictConfig, run: RunDir) -> list[Path]:
     # counterfactual policy iteration's rounds after the first
@@ -140,8 +149,7 @@ register(Stage(
     "expert", pipeline.run_expert,
     keys=lambda cfg: ("seed", "subsets", "backbone", "env", "-env.num_envs", "expert", "memory.horizon",
                       "checkpoint.expert_chunk"),
-    inputs=lambda cfg, run: {"agent": run.agent / "model.safetensors"} if trains_own_agent(cfg) else {},
-    files=expert_files,
+    inputs=backbone_inputs, files=expert_files,
 ))  # fmt: skip
 register(Stage(
     "offline", lambda cfg, backbone, run, logger: pipeline.run_offline(cfg, backbone, run, logger, offline_heads(cfg)),
@@ -153,7 +161,7 @@ register(Stage(
     # round 0 only: the random gate's episodes and the head fitted on them
     "counterfactual", pipeline.run_counterfactual,
     keys=lambda cfg: (*_COUNTERFACTUAL_KEYS, "-counterfactual.rounds", "-counterfactual.round_eval_episodes"),
-    heads=lambda cfg: trained_by("counterfactual"),
+    heads=lambda cfg: trained_by("counterfactual"), inputs=backbone_inputs,
     files=lambda cfg, run: [*head_files(cfg, run, "counterfactual"), run.counterfactual_round(0)],
     enabled=lambda cfg: cfg.counterfactual.episodes_per_subset > 0,
 ))  # fmt: skip

@@ -44,7 +44,7 @@ def test_the_agent_stage_trains_the_agent_that_every_later_stage_runs(agent_run)
     out, results = agent_run
     state = json.loads((out / "state.json").read_text())
     assert list(state["stages"]) == ["agent", "expert", "offline", "online", "eval"]
-    assert state["stages"]["expert"]["inputs"]["agent"]  # the expert stage recorded which agent it embedded with
+    assert state["stages"]["expert"]["inputs"]["backbone"]  # the expert stage recorded which agent it embedded with
     config = (out / "config.yaml").read_text()
     assert f"model: {out / 'agent'}" in config
     backbone = HFBackbone(str(out / "agent"), prompt="compact", image_size=56)
@@ -69,6 +69,41 @@ def test_an_agent_trained_before_is_loaded_without_the_agent_stage(agent_run, tm
     train(agent_toy(run, f"backbone.model={out / 'agent'}", "eval.methods=[none,complete]"))
     assert list(json.loads((run / "state.json").read_text())["stages"]) == ["expert", "offline", "online", "eval"]
     assert not (run / "agent").exists()
+
+
+def test_an_agent_changed_at_the_same_path_reruns_every_stage_that_read_it(agent_run, tmp_path):
+    """A run names its agent by content, not by path: new weights at the same directory (an agent re-shipped in
+    place) rerun the stages that played or embedded with it and evaluate again; unchanged ones reuse them."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    out, _ = agent_run
+    agent, run = tmp_path / "agent", tmp_path / "run"
+    shutil.copytree(out / "agent", agent)
+    overrides = (f"backbone.model={agent}", "eval.methods=[none,complete]")
+    train(agent_toy(run, *overrides))
+
+    def records():
+        state = json.loads((run / "state.json").read_text())["stages"]
+        cached = sorted((run / "eval").glob("*/complete.json"))
+        return {stage: state[stage]["inputs"].get("backbone") for stage in ("expert", "online")}, \
+            json.loads(cached[0].read_text())["key"]  # fmt: skip
+
+    first, buffer = records(), run / "expert" / "buffer"
+    built = max(p.stat().st_mtime_ns for p in buffer.rglob("*") if p.is_file())
+    train(agent_toy(run, *overrides))
+    assert records() == first  # unchanged agent: every stage and the cached evaluation reused
+    assert max(p.stat().st_mtime_ns for p in buffer.rglob("*") if p.is_file()) == built
+
+    weights = load_file(agent / "model.safetensors")
+    save_file({name: tensor * 1.01 for name, tensor in weights.items()}, agent / "model.safetensors",
+              metadata={"format": "pt"})  # fmt: skip
+    train(agent_toy(run, *overrides))
+    (inputs, key), (first_inputs, first_key) = records(), first
+    assert all(inputs[s] and inputs[s] != first_inputs[s] for s in inputs)  # the new content was recorded ...
+    assert key != first_key  # ... and the evaluation recomputed, not read from the old agent's cache
+    assert max(p.stat().st_mtime_ns for p in buffer.rglob("*") if p.is_file()) > built
 
 
 def test_counterfactual_labels_on_the_neural_agent(agent_run, tmp_path):

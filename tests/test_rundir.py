@@ -130,3 +130,23 @@ def test_each_stage_records_only_the_keys_it_depends_on():
     assert "online.lr" in stage_config(cfg, "online") and "online.lr" not in stage_config(cfg, "offline")
     assert "env.num_envs" not in stage_config(cfg, "expert") and "env.num_envs" in stage_config(cfg, "online")
     assert "eval.episodes" not in {k for s in ("expert", "offline", "online") for k in stage_config(cfg, s)}
+
+
+def test_a_big_file_is_hashed_once_and_again_when_it_changes(tmp_path, monkeypatch):
+    """Weights at or above checkpoint.MEMO_MIN_BYTES are hashed once per process, remembered by path, size, mtime
+    and inode; a rewritten file (a re-shipped agent) is hashed again."""
+    import hashlib
+
+    from memctrl import checkpoint
+
+    monkeypatch.setattr(checkpoint, "MEMO_MIN_BYTES", 1)
+    monkeypatch.setattr(checkpoint, "_memo", {})
+    weights = tmp_path / "model.safetensors"
+    weights.write_bytes(b"old weights")
+    assert checkpoint.file_digest(weights) == hashlib.sha256(b"old weights").hexdigest()
+    assert len(checkpoint._memo) == 1
+    assert checkpoint.file_digest(weights) == hashlib.sha256(b"old weights").hexdigest()
+    replacement = tmp_path / "new.safetensors"
+    replacement.write_bytes(b"new weights")
+    replacement.replace(weights)  # as ship() replaces an agent: a new file at the same path
+    assert checkpoint.file_digest(weights) == hashlib.sha256(b"new weights").hexdigest()
