@@ -393,3 +393,56 @@ def test_a_warm_restart_starts_from_the_trained_agents_vocabulary_and_weights(to
     before, after = load_file(source / "model.safetensors"), load_file(warm / "model.safetensors")
     assert before.keys() == after.keys() and all(torch.equal(before[k], after[k]) for k in before)
     assert json.loads((warm / "pretrain.json").read_text())["init_from"] == str(source)
+
+
+# --- the reasoning step (pretrain.reasoning) ---------------------------------------------------------------------
+
+
+def test_the_teacher_states_its_current_goal_with_the_objects_it_resolved():
+    """ContextPlanner.act_with_goal: the response act gives, and the goal it pursues: ``"explore"`` while the object
+    it acts on next is unknown, else the goal's verb and object; a goal finished moves it to the next one."""
+    from memctrl.envs.babyai.planner_policy import EXPLORE, ContextPlanner, PlannerConfig
+
+    env = BabyAIEBEnv("long_horizon", split="train", render=False)
+    demos = demonstrations(env, 2, policy="complete", rate=1.0, horizon=None, action_noise=0.0,
+                           rng=np.random.default_rng(0))  # fmt: skip
+    goals = [demo.goal for demo in demos]
+    assert EXPLORE in goals and len(set(goals)) >= 3  # it explores, then pursues several goals in turn
+    for demo in demos:
+        assert demo.goal == EXPLORE or demo.goal.startswith(("go to the", "pick up the", "open the", "put the"))
+        if demo.goal.startswith(("pick up the", "open the", "go to the")) and demo.action.startswith("navigate"):
+            assert demo.goal.split(" the ", 1)[1] in demo.instruction or "key" in demo.action
+    teacher = lambda: ContextPlanner(PlannerConfig(p_random_action=0.0, p_hallucinate=0.0, p_distract=0.0, seed=3))  # noqa: E731
+    observation = env.reset(2)
+    args = (observation, env.episode_language_instruction, [], env.language_skill_set)
+    response, goal = teacher().act_with_goal(*args)
+    assert teacher().act(*args) == response and goal == demos[0].goal
+
+
+def test_with_reasoning_the_label_states_the_goal_before_the_plan(toy_run):
+    """``pretrain.reasoning``: the answer the agent learns is ``goal: <goal>. executable_plan: [<action>]``, in tokens
+    of its own vocabulary (no unknown token), and decode_plan reads the action from it."""
+    env = BabyAIEBEnv("spatial", split="val", resolution=56)
+    demos = demonstrations(env, 0, policy="complete", rate=1.0, horizon=8, action_noise=0.0,
+                           rng=np.random.default_rng(1))  # fmt: skip
+    processor = AutoProcessor.from_pretrained(toy_run / AGENT_DIR)
+    tokenizer = processor.tokenizer
+    for demo in demos[:6]:
+        plain = data.encode(processor, [demo], toy_config())
+        reasoned = data.encode(processor, [demo], toy_config(reasoning=True))
+        answer = reasoned["input_ids"][0, reasoned["labels"][0] != data.IGNORE]
+        text = tokenizer.decode(answer, skip_special_tokens=True)
+        assert text.startswith("goal :") and tokenizer.unk_token_id not in answer.tolist()
+        assert decode_plan(text, demo.action_names) == [demo.action]
+        assert (plain["labels"] != data.IGNORE).sum() < (reasoned["labels"] != data.IGNORE).sum()
+    assert compact_answer("turn left") == "executable_plan: [turn left]"  # without a goal, as before
+
+
+def test_an_agent_trained_with_reasoning_plays_through_hfbackbone(tmp_path):
+    cfg = toy_config(steps=2, reasoning=True, max_new_tokens=24)
+    trained = pretrain(cfg, tmp_path, seed=0, progress=False)
+    assert json.loads((trained / SUMMARY).read_text())["reasoning"] is True
+    backbone = HFBackbone(str(trained), **agent_backbone_kwargs(cfg))
+    env, observation = episode("base")
+    text = backbone.act(observation, env.episode_language_instruction, [], env.language_skill_set)
+    assert isinstance(decode_plan(text, env.language_skill_set), list)  # two steps of training: any answer reads

@@ -24,7 +24,9 @@ prompt: lean                          # full | compact | lean (prompts.py); lean
                                       # equal time: docs/agent.md)
 describe_observation: true            # the current observation's text description in the prompt
 image_size: 56                        # px, = 7 view tiles x model.patch_size (one patch per tile)
-max_new_tokens: 16                    # tokens; the compact answer is about 11
+max_new_tokens: 16                    # tokens; the compact answer is about 11 (about 20 with reasoning)
+reasoning: false                      # the answer states the teacher's current goal first ("goal: pick up the red
+                                      # ball. executable_plan: [...]"; "goal: explore" while its object is unknown)
 
 # Demonstrations (teacher.py): ContextPlanner with every imperfection off, on contexts from mixed memory policies.
 horizons: [2, 4, 8, null]             # context horizons drawn per episode (null = unlimited)

@@ -161,6 +161,7 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         "loss_last": _mean(losses[-cfg.report_window :]),
         "val_success_complete_h8": final,
         "val_history": history,
+        "reasoning": bool(cfg.get("reasoning")),  # whether its answer states the teacher's goal first
         "dagger_from_step": dagger_from,  # the first step whose chunk the agent played (None: no DAgger this run)
         "backbone": agent_backbone_kwargs(cfg),
         "init_from": str(start_from) if start_from is not None else None,

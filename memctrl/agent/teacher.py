@@ -43,6 +43,7 @@ class Demonstration:
     context: list[MemoryEntry]
     action_names: list[str]
     action: str
+    goal: str | None = None  # the teacher's current goal, its objects resolved, or "explore"
 
 
 def rule_keep(entry: MemoryEntry, context: Sequence[MemoryEntry]) -> bool:
@@ -107,8 +108,9 @@ def demonstrations(
     bank, out, gate = MemoryBank(horizon), [], memory_gate(policy, rate, rng)
     while not done:
         context = bank.context()
-        action = teacher.act(observation, instruction, context, names)["executable_plan"][0]["action_name"]
-        out.append(Demonstration(observation, instruction, context, names, action))
+        response, goal = teacher.act_with_goal(observation, instruction, context, names)
+        action = response["executable_plan"][0]["action_name"]
+        out.append(Demonstration(observation, instruction, context, names, action, goal))
         if actor is not None:
             executed = actor(observation, instruction, context, names)
         else:

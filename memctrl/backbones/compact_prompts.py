@@ -105,6 +105,9 @@ def compact_messages(
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
 
 
-def compact_answer(action: str) -> str:
-    """The reply the compact prompt asks for (what an agent trained on it says)."""
-    return COMPACT_ANSWER.format(action=action)
+def compact_answer(action: str, goal: str | None = None) -> str:
+    """The reply the compact prompt asks for (what an agent trained on it says); with a ``goal``, a short
+    reasoning step first (``goal: pick up the red ball. executable_plan: [...]``), as EmbodiedBench's answer
+    reasons before its ``executable_plan``."""
+    answer = COMPACT_ANSWER.format(action=action)
+    return f"goal: {goal}. {answer}" if goal else answer

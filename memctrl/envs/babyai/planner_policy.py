@@ -58,6 +58,7 @@ from memctrl.envs.babyai.instructions import (
 from memctrl.memory import MemoryEntry
 
 PUT_DOWN = "put down the object in hand"
+EXPLORE = "explore"  # the goal while the object acted on next is not yet known (ContextPlanner.act's "goal")
 CONDITION_PATIENCE_ROOMS = 4  # rooms visited without seeing the condition object before taking "otherwise"
 CONDITION_PATIENCE_STEPS = 15  # or env steps (read off the observation, so it works without memory too)
 
@@ -168,6 +169,16 @@ class ContextPlanner:
         context: Sequence[MemoryEntry],
         action_names: Sequence[str],
     ) -> dict[str, Any]:
+        """One step's response in EmbodiedBench's JSON shape (:meth:`act_with_goal`'s, without the goal)."""
+        return self.act_with_goal(observation, instruction, context, action_names)[0]
+
+    def act_with_goal(
+        self,
+        observation: dict[str, Any],
+        instruction: str,
+        context: Sequence[MemoryEntry],
+        action_names: Sequence[str],
+    ) -> tuple[dict[str, Any], str | None]:
         """One step's response in EmbodiedBench's JSON shape, with a one-action ``executable_plan``.
 
         Args:
@@ -177,7 +188,9 @@ class ContextPlanner:
             action_names: the episode's ``language_skill_set``.
 
         Returns:
-            ``{"visual_state_description", "reasoning_and_reflection", "language_plan", "executable_plan"}``.
+            ``({"visual_state_description", "reasoning_and_reflection", "language_plan", "executable_plan"},
+            goal)``: ``goal`` is the goal it pursues, its objects resolved (``"pick up the red ball"``), or
+            ``"explore"``; ``None`` when an imperfection chose the action.
         """
         knowledge = _Knowledge.build(observation, context)
         parsed = _parse(instruction)
@@ -190,13 +203,14 @@ class ContextPlanner:
         p_random = self.config.p_random_action + min(
             self.config.max_distraction, self.config.p_distract * irrelevant
         )
+        goal = None
         if draw < p_random:
             name, reason = str(self.rng.choice(list(action_names))), "I try something different."
         elif draw < p_random + self.config.p_hallucinate and unseen:
             target = str(self.rng.choice(unseen))
             name, reason = f"navigate to the {target}", f"The {target} must be around here."
         else:
-            name, reason = self._plan(parsed, knowledge)
+            (name, reason), goal = self._plan(parsed, knowledge)
         if name not in action_names:
             name, reason = "turn left", reason + f" ('{name}' is not available; I look around instead.)"
         return {
@@ -204,7 +218,7 @@ class ContextPlanner:
             "reasoning_and_reflection": reason,
             "language_plan": f"Next I {name}.",
             "executable_plan": [{"action_id": list(action_names).index(name), "action_name": name}],
-        }
+        }, goal
 
     def should_keep(
         self, observation: dict[str, Any], instruction: str, context: Sequence[MemoryEntry]
@@ -227,7 +241,10 @@ class ContextPlanner:
         )  # fmt: skip
 
     # ---- planning ----
-    def _plan(self, parsed: Instruction, k: _Knowledge) -> tuple[str, str]:
+    def _plan(self, parsed: Instruction, k: _Knowledge) -> tuple[tuple[str, str], str]:
+        """``((action, reason), goal)``: ``goal`` is the current goal with its resolved objects (``"pick up the
+        red ball"``, ``"put the red ball next to the blue box"``), or ``"explore"`` while an object it needs or
+        the instruction's condition is not yet known."""
         goals = parsed.goals
         if parsed.condition is not None:
             cond = parsed.condition.name
@@ -236,7 +253,7 @@ class ContextPlanner:
             elif len(k.rooms_visited) >= CONDITION_PATIENCE_ROOMS or k.env_step >= CONDITION_PATIENCE_STEPS:
                 goals = parsed.otherwise
             else:
-                return self._explore(k, set(), f"I have not seen a {cond} yet, so I keep looking.")
+                return self._explore(k, set(), f"I have not seen a {cond} yet, so I keep looking."), EXPLORE
         targets = self._resolve_all(goals, k)
         # Goals are done in order, so the one after the last goal known done is current (when every goal
         # looks done, the last one is retried).
@@ -246,7 +263,7 @@ class ContextPlanner:
             t for g, (t, _) in list(zip(goals, targets, strict=True))[current + 1 :] if g.verb == "open" and t
         }
         goal, (target, fixed) = goals[current], targets[current]
-        return self._act_goal(goal, target, fixed, k, later_open)
+        return self._act_goal(goal, target, fixed, k, later_open), _goal_text(goal.verb, target, fixed, k)
 
     def _resolve_all(self, goals: tuple[Goal, ...], k: _Knowledge) -> list[tuple[str | None, str | None]]:
         out, previous = [], None
@@ -340,6 +357,18 @@ class ContextPlanner:
             return f"go through the {name}", why + f" I go back through the {name}."
         side = "left" if self.rng.random() < 0.5 else "right"
         return f"turn {side}", why + " I look around."
+
+
+def _goal_text(verb: str, target: str | None, fixed: str | None, k: _Knowledge) -> str:
+    """The current goal in words, with the objects it resolved; :data:`EXPLORE` while the one it acts on next is
+    unknown (an unresolved reference, an object not yet seen, the put's place not yet seen)."""
+    if target is None or (verb == "put" and k.carrying == target and (fixed is None or fixed not in k.objects)):
+        return EXPLORE
+    if verb == "put" and k.carrying == target:
+        return f"put the {target} next to the {fixed}"
+    if target not in k.objects:
+        return EXPLORE
+    return f"{'pick up' if verb == 'put' else verb} the {target}"
 
 
 def _refs(parsed: Instruction) -> list[Ref]:
