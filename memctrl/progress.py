@@ -46,14 +46,17 @@ class StageProgress:
             if self.done:
                 self._line(f"resumed at {self.done}/{self.total} {unit}")
 
-    def update(self, n: int = 1) -> None:
-        """``n`` more units done."""
+    def update(self, n: int = 1, note: str | None = None) -> None:
+        """``n`` more units done; ``note`` (e.g. the loss) is shown beside the count."""
         self.done = min(self.total, self.done + n)
         if self._bar is not None:
             self._bar.update(n)
+            if note:
+                self._bar.set_postfix_str(note, refresh=False)
         elif self.enabled and 10 * self.done >= self._next_line * self.total:
             self._next_line = 10 * self.done // self.total + 1
-            self._line(f"{self.done}/{self.total} {self.unit} ({100 * self.done // self.total}%), {self._elapsed()}")
+            tail = f", {note}" if note else ""
+            self._line(f"{self.done}/{self.total} {self.unit} ({100 * self.done // self.total}%), {self._elapsed()}{tail}")
 
     def tick(self) -> None:
         """One unit done (the ``on_episode`` callback collectors call)."""

@@ -77,3 +77,21 @@ def test_a_toy_run_shows_one_display_per_stage_with_its_whole_total(tmp_path, ca
         assert lines[-1].startswith(f"[{stage}] {total}/{total} {unit} (100%)"), (stage, lines)
         shown = [int(line.split()[1].split("/")[0]) for line in lines]
         assert shown == sorted(shown)
+
+
+def test_agent_pretraining_is_one_display_in_steps_or_in_its_clock_budget(tmp_path, capsys):
+    """memctrl.agent.pretrain: under a step budget it counts steps, under a clock budget the budget's seconds (its
+    step ceiling is not the total); each plain line carries the step and the loss."""
+    from memctrl.agent import pretrain
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="pretrain_agent", overrides=["pretrain=toy", "pretrain.val_episodes=0"]).pretrain
+    cfg.steps = 10
+    pretrain(cfg, tmp_path / "steps", seed=0, progress=True)
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("[pretrain agent] ")]
+    assert 1 <= len(lines) <= 10 and lines[-1].startswith("[pretrain agent] 10/10 steps (100%)")
+    assert re.search(r", step 10, loss \d+\.\d{3}$", lines[-1])
+    cfg.steps, cfg.time_limit_min = 100000, 0.05  # 3 s of training
+    pretrain(cfg, tmp_path / "clock", seed=0, progress=True)
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("[pretrain agent] ")]
+    assert lines and lines[-1].startswith("[pretrain agent] 3/3 s (100%)") and "/100000" not in "".join(lines)

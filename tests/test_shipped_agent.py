@@ -78,6 +78,7 @@ def test_val_prompts_produce_no_unknown_token():
     processor = AutoProcessor.from_pretrained(agent)
     options = backbone_options(agent)
     cfg = SimpleNamespace(**{key: options[key] for key in ("prompt", "describe_observation", "image_size")})
+    cfg.reasoning = json.loads((agent / "pretrain.json").read_text()).get("reasoning", False)  # its answers too
     unknown, total, rng = 0, 0, np.random.default_rng(0)
     for subset in SUBSETS:
         env = BabyAIEBEnv(subset, split="val", resolution=options["image_size"])

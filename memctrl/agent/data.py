@@ -83,7 +83,7 @@ def encode(processor: Any, batch: list[Demonstration], cfg: Any) -> dict[str, to
     for demo in batch:
         messages, arrays = chat(demo, cfg)
         prompt = processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
-        goal = demo.goal if cfg.get("reasoning") else None
+        goal = demo.goal if getattr(cfg, "reasoning", False) else None
         texts.append(f"{prompt}{compact_answer(demo.action, goal)} {END}")
         images.append([resize_image(array, cfg.image_size) for array in arrays])
     side, processor.tokenizer.padding_side = processor.tokenizer.padding_side, "right"
@@ -148,7 +148,7 @@ def corpus(cfg: Any, seed: int) -> list[str]:
                 env, int(rng.integers(TRAIN_EPISODES)), policy="complete", rate=1.0, horizon=2, action_noise=0.2,
                 rng=rng,
             )  # fmt: skip
-            if cfg.get("reasoning"):  # the answers' goals: words of the instructions, "goal" and "explore"
+            if getattr(cfg, "reasoning", False):  # the answers' goals: words of the instructions, "goal" and "explore"
                 texts += [compact_answer(demo.action, demo.goal) for demo in demos]
             for demo in demos[:: max(1, len(demos) // 3)]:
                 demo.observation = {**demo.observation, "head_rgb": None}

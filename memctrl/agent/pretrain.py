@@ -36,6 +36,7 @@ from memctrl.agent.tokenizer import build_tokenizer
 from memctrl.backbones.decoding import decode_plan
 from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
 from memctrl.envs.memory_env import EMPTY_PLAN
+from memctrl.progress import StageProgress
 
 AGENT_DIR, WORK_DIR = "agent", "pretrain"
 STAGE = "pretrain"
@@ -118,9 +119,13 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
     )
     envs = data.train_envs(cfg.image_size)
     start, chunk_index, chunk, dagger_from = time.perf_counter() - elapsed, -1, [], None
-    bar = tqdm(total=cfg.steps, initial=step, desc="pretrain agent", disable=not progress, dynamic_ncols=True)
-    model.train()
     limit = 60 * cfg.time_limit_min if cfg.time_limit_min else math.inf  # s
+    # One display for the stage: under a clock budget it counts the budget's seconds (steps is only a ceiling).
+    if math.isfinite(limit):
+        bar = StageProgress("pretrain agent", max(1, int(limit)), unit="s", initial=int(elapsed), enabled=progress)
+    else:
+        bar = StageProgress("pretrain agent", cfg.steps, unit="steps", initial=step, enabled=progress)
+    model.train()
     while step < cfg.steps and (time.perf_counter() - start) < limit:
         if step // cfg.steps_per_chunk != chunk_index:
             chunk_index = step // cfg.steps_per_chunk
@@ -141,13 +146,15 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         optimizer.step()
         step += 1
         losses.append(answer_loss.item())
-        bar.update(1)
-        bar.set_postfix(loss=f"{sum(losses[-20:]) / len(losses[-20:]):.3f}")
+        note = f"step {step}, loss {sum(losses[-20:]) / len(losses[-20:]):.3f}"
+        bar.update(int(time.perf_counter() - start) - bar.done if math.isfinite(limit) else 1, note=note)
         if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
             history.append(_validate(model, processor, cfg, work, step, seed))
             model.train()
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             _checkpoint(checkpoint, model, optimizer, step, losses, time.perf_counter() - start, history)
+    if math.isfinite(limit) and step < cfg.steps:  # the clock ended it: the budget is spent
+        bar.update(bar.total - bar.done, note=f"step {step}")
     bar.close()
     seconds = time.perf_counter() - start
     _checkpoint(checkpoint, model, optimizer, step, losses, seconds, history)
@@ -161,7 +168,7 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         "loss_last": _mean(losses[-cfg.report_window :]),
         "val_success_complete_h8": final,
         "val_history": history,
-        "reasoning": bool(cfg.get("reasoning")),  # whether its answer states the teacher's goal first
+        "reasoning": bool(getattr(cfg, "reasoning", False)),  # whether its answer states the teacher's goal first
         "dagger_from_step": dagger_from,  # the first step whose chunk the agent played (None: no DAgger this run)
         "backbone": agent_backbone_kwargs(cfg),
         "init_from": str(start_from) if start_from is not None else None,
