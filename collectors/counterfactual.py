@@ -336,8 +336,9 @@ def delta_table(data: TensorDict) -> list[dict[str, Any]]:
     masks = {"all": torch.ones_like(delta, dtype=torch.bool)}
     masks |= {flag: data[flag].reshape(-1) > 0.5 for flag in STEP_FLAGS}
     masks |= {f"action: {kind}": data["action_kind"].reshape(-1) == i for i, kind in enumerate(ACTION_KINDS)}
+    # A kind with no step has no mean: None (JSON null), not NaN, which strict JSON readers refuse.
     return [{"kind": name, "count": int(mask.sum()),
-             "mean_delta": float(delta[mask].mean()) if mask.any() else float("nan"),
-             "positive": float((delta[mask] > 0).float().mean()) if mask.any() else float("nan"),
-             "negative": float((delta[mask] < 0).float().mean()) if mask.any() else float("nan")}
+             "mean_delta": float(delta[mask].mean()) if mask.any() else None,
+             "positive": float((delta[mask] > 0).float().mean()) if mask.any() else None,
+             "negative": float((delta[mask] < 0).float().mean()) if mask.any() else None}
             for name, mask in masks.items()]  # fmt: skip

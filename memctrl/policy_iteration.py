@@ -208,6 +208,9 @@ def delta_markdown(table: list[dict[str, Any]]) -> str:
     """The Δ table as markdown: one row per kind of step."""
     lines = ["| Kind of step | Steps | Mean Δ | Δ > 0 | Δ < 0 |", "|---|---|---|---|---|"]
     for row in table:
+        if not row["count"]:  # a kind no step had: nothing to average
+            lines.append(f"| {row['kind']} | 0 | – | – | – |")
+            continue
         lines.append(f"| {row['kind']} | {row['count']} | {row['mean_delta']:+.3f} | {100 * row['positive']:.1f}% "
                      f"| {100 * row['negative']:.1f}% |")  # fmt: skip
     return "\n".join(lines) + "\n"

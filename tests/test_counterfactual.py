@@ -27,6 +27,7 @@ from memctrl.envs.babyai import BabyAIEBEnv
 from memctrl.envs.babyai.planner import PlannerBackbone
 from memctrl.errors import ConfigError
 from memctrl.heads import MemoryHead, make_memory_actor
+from memctrl.policy_iteration import delta_markdown
 from memctrl.rundir import StaleStageError
 from memctrl.stages import stage_config
 from memctrl.train import train
@@ -113,7 +114,9 @@ def test_delta_table_means_by_kind_of_step():
     assert rows["first"]["mean_delta"] == 2.0 and rows["first"]["positive"] == 1.0
     assert rows["invalid"]["mean_delta"] == 0.0 and rows["invalid"]["negative"] == 0.5
     assert rows["action: navigate to"]["mean_delta"] == 1.0 and rows["action: put down"]["mean_delta"] == -1.0
-    assert rows["action: open"]["count"] == 0
+    assert rows["action: open"]["count"] == 0 and rows["action: open"]["mean_delta"] is None  # not NaN
+    json.loads(json.dumps(list(rows.values())), parse_constant=pytest.fail)  # strict JSON: no NaN anywhere
+    assert "| action: open | 0 | – | – | – |" in delta_markdown(list(rows.values()))
 
 
 def test_bce_sample_weights_scale_each_term():
