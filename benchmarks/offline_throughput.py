@@ -48,7 +48,7 @@ def load_config(overrides: list[str]) -> DictConfig:
 
 def samples_per_s(cfg: DictConfig, directory: Path, *, in_memory: bool, steps: int, train: bool) -> float:
     """Samples per second over ``steps`` draws of ``offline.batch_size`` (plus a BCE step if ``train``)."""
-    label_key = f"label_{cfg.expert.labels}"
+    label_key = f"label_{cfg.expert.labels[0]}"  # the one label rule the benchmark trains (expert.labels=[paper])
     buffer = ExpertBuffer.load(directory, batch_size=cfg.offline.batch_size, label_key=label_key,
                                seed=cfg.seed, in_memory=in_memory)  # fmt: skip
     buffer.balance()

@@ -1,0 +1,24 @@
+"""The benchmark scripts run to their headline line (small sizes; their figures are not asserted: benchmarks print
+measured ratios, tests do not time anything)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_benchmark(script: str, *args: str) -> str:
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout
+
+
+def test_offline_throughput_reads_the_buffer_of_the_one_label_rule_it_trains():
+    out = run_benchmark("offline_throughput.py", "--repeats", "1", "--steps", "3", "--episodes-per-subset", "6")
+    assert re.search(r"^ram_over_memmap_bce_step: \d+\.\d\d$", out, re.M)
+    assert re.search(r"offline_train_seconds: \d+\.\d\d\s*$", out)
