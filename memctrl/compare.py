@@ -54,11 +54,17 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
             )
         runs.append(run)
     first = flatten(runs[0].get("config", {}))
+    first_agent = runs[0].get("provenance", {}).get("backbone_digest")
     for path, run in zip(paths[1:], runs[1:], strict=True):
         config = flatten(run.get("config", {}))
         differ = sorted(
             k for k in first.keys() | config.keys() if not _free(k) and first.get(k) != config.get(k)
         )
+        # A local agent is compared by content where both runs recorded it: one checkpoint at two paths pools,
+        # different weights at one path do not.
+        agent = run.get("provenance", {}).get("backbone_digest")
+        if first_agent and agent:
+            differ = sorted({k for k in differ if k != "backbone.model"} | ({"backbone (content)"} if agent != first_agent else set()))
         if differ:
             raise ValueError(
                 f"{path} differs from {paths[0]} in more than the seed: {', '.join(differ)} "

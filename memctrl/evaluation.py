@@ -306,4 +306,6 @@ def provenance(cfg: DictConfig) -> dict[str, Any]:
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "torch_threads": torch.get_num_threads(),
         "seed": cfg.seed,
+        # the local checkpoint's content (None for a hub id or the planner): the agent itself, not its path
+        "backbone_digest": digest(model_dir) if (model_dir := local_model_dir(cfg.backbone)) else None,
     }

@@ -87,6 +87,8 @@ def test_an_agent_changed_at_the_same_path_reruns_every_stage_that_read_it(agent
     def records():
         state = json.loads((run / "state.json").read_text())["stages"]
         cached = sorted((run / "eval").glob("*/complete.json"))
+        recorded = json.loads((run / "results.json").read_text())["provenance"]["backbone_digest"]
+        assert recorded == state["expert"]["inputs"]["backbone"]  # results.json names the agent by content too
         return {stage: state[stage]["inputs"].get("backbone") for stage in ("expert", "online")}, \
             json.loads(cached[0].read_text())["key"]  # fmt: skip
 

@@ -62,6 +62,24 @@ def test_compare_refuses_runs_of_different_recipes(tmp_path):
         load_runs([tmp_path / "a", tmp_path / "b"])
 
 
+def test_a_local_agent_is_compared_by_its_recorded_content_not_its_path(tmp_path):
+    """Runs that recorded their agent's digest (results.json provenance) pool when the same checkpoint sat at two
+    paths, and refuse to pool when the weights at one path changed between them."""
+
+    def run(name: str, seed: int, model: str, agent: str) -> None:
+        _run(tmp_path, name, seed, head=[1, 0], rival=[0, 0], backbone={"kind": "hf", "model": model})
+        results = json.loads((tmp_path / name / "results.json").read_text())
+        results["provenance"] = {"backbone_digest": agent}
+        (tmp_path / name / "results.json").write_text(json.dumps(results))
+
+    run("main", 0, "/work/main/agent", "aaa")
+    run("copy", 1, "/work/copy/agent", "aaa")
+    run("reshipped", 2, "/work/main/agent", "bbb")
+    assert len(load_runs([tmp_path / "main", tmp_path / "copy"])) == 2
+    with pytest.raises(ValueError, match=r"in more than the seed: backbone \(content\)"):
+        load_runs([tmp_path / "main", tmp_path / "reshipped"])
+
+
 def test_compare_names_a_missing_run_and_needs_two(tmp_path):
     _run(tmp_path, "a", 0, head=[1, 0], rival=[0, 0])
     with pytest.raises(FileNotFoundError, match="no results.json at .*missing"):
