@@ -17,7 +17,7 @@ backbone:
   prompt: lean                        # the options the shipped agent was trained for (its pretrain.json; tested)
   describe_observation: true
   image_size: 56                      # px
-  max_new_tokens: 16                  # tokens
+  max_new_tokens: 24                  # tokens (its answer states a goal first: at most about 17)
   pooling: mean                       # μ reads the mean over the span: held out, the last token's state barely
                                       # carries the labels on this agent (benchmarks/head_probe.py, docs/agent.md)
   prefix_cache: false                 # the compact prompt's constant lead is ~30 of ~360 tokens: reuse ran
