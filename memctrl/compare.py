@@ -64,7 +64,9 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
         # different weights at one path do not.
         agent = run.get("provenance", {}).get("backbone_digest")
         if first_agent and agent:
-            differ = sorted({k for k in differ if k != "backbone.model"} | ({"backbone (content)"} if agent != first_agent else set()))
+            differ = [k for k in differ if k != "backbone.model"]
+            if agent != first_agent:
+                differ.append("backbone (content)")
         if differ:
             raise ValueError(
                 f"{path} differs from {paths[0]} in more than the seed: {', '.join(differ)} "

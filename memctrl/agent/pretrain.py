@@ -120,9 +120,12 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
     envs = data.train_envs(cfg.image_size)
     start, chunk_index, chunk, dagger_from = time.perf_counter() - elapsed, -1, [], None
     limit = 60 * cfg.time_limit_min if cfg.time_limit_min else math.inf  # s
+    by_clock = math.isfinite(limit)
     # One display for the stage: under a clock budget it counts the budget's seconds (steps is only a ceiling).
-    if math.isfinite(limit):
-        bar = StageProgress("pretrain agent", max(1, int(limit)), unit="s", initial=int(elapsed), enabled=progress)
+    if by_clock:
+        bar = StageProgress(
+            "pretrain agent", max(1, int(limit)), unit="s", initial=int(elapsed), enabled=progress
+        )
     else:
         bar = StageProgress("pretrain agent", cfg.steps, unit="steps", initial=step, enabled=progress)
     model.train()
@@ -147,13 +150,13 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         step += 1
         losses.append(answer_loss.item())
         note = f"step {step}, loss {sum(losses[-20:]) / len(losses[-20:]):.3f}"
-        bar.update(int(time.perf_counter() - start) - bar.done if math.isfinite(limit) else 1, note=note)
+        bar.update(int(time.perf_counter() - start) - bar.done if by_clock else 1, note=note)
         if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
             history.append(_validate(model, processor, cfg, work, step, seed))
             model.train()
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             _checkpoint(checkpoint, model, optimizer, step, losses, time.perf_counter() - start, history)
-    if math.isfinite(limit) and step < cfg.steps:  # the clock ended it: the budget is spent
+    if by_clock and step < cfg.steps:  # the clock ended it: the budget is spent
         bar.update(bar.total - bar.done, note=f"step {step}")
     bar.close()
     seconds = time.perf_counter() - start
@@ -168,7 +171,7 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         "loss_last": _mean(losses[-cfg.report_window :]),
         "val_success_complete_h8": final,
         "val_history": history,
-        "reasoning": bool(getattr(cfg, "reasoning", False)),  # whether its answer states the teacher's goal first
+        "reasoning": bool(getattr(cfg, "reasoning", False)),  # its answer states the teacher's goal first
         "dagger_from_step": dagger_from,  # the first step whose chunk the agent played (None: no DAgger this run)
         "backbone": agent_backbone_kwargs(cfg),
         "init_from": str(start_from) if start_from is not None else None,

@@ -362,13 +362,13 @@ class ContextPlanner:
 def _goal_text(verb: str, target: str | None, fixed: str | None, k: _Knowledge) -> str:
     """The current goal in words, with the objects it resolved; :data:`EXPLORE` while the one it acts on next is
     unknown (an unresolved reference, an object not yet seen, the put's place not yet seen)."""
-    if target is None or (verb == "put" and k.carrying == target and (fixed is None or fixed not in k.objects)):
+    if target is None:
         return EXPLORE
-    if verb == "put" and k.carrying == target:
-        return f"put the {target} next to the {fixed}"
+    if verb == "put" and k.carrying == target:  # holding it: the place is what it needs next
+        return f"put the {target} next to the {fixed}" if fixed in k.objects else EXPLORE
     if target not in k.objects:
         return EXPLORE
-    return f"{'pick up' if verb == 'put' else verb} the {target}"
+    return f"{'pick up' if verb == 'put' else verb} the {target}"  # a put's object is fetched first
 
 
 def _refs(parsed: Instruction) -> list[Ref]:
