@@ -67,6 +67,8 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
             differ = [k for k in differ if k != "backbone.model"]
             if agent != first_agent:
                 differ.append("backbone (content)")
+        elif first_agent or agent:  # one run predates the record: its agent's content is unknown
+            differ.append("backbone (content recorded by one run only)")
         if differ:
             raise ValueError(
                 f"{path} differs from {paths[0]} in more than the seed: {', '.join(differ)} "

@@ -78,6 +78,9 @@ def test_a_local_agent_is_compared_by_its_recorded_content_not_its_path(tmp_path
     assert len(load_runs([tmp_path / "main", tmp_path / "copy"])) == 2
     with pytest.raises(ValueError, match=r"in more than the seed: backbone \(content\)"):
         load_runs([tmp_path / "main", tmp_path / "reshipped"])
+    _run(tmp_path, "older", 3, head=[1, 0], rival=[0, 0], backbone={"kind": "hf", "model": "/work/main/agent"})
+    with pytest.raises(ValueError, match=r"backbone \(content recorded by one run only\)"):
+        load_runs([tmp_path / "main", tmp_path / "older"])  # a run from before the record: content unknown
 
 
 def test_compare_names_a_missing_run_and_needs_two(tmp_path):
