@@ -12,7 +12,7 @@ Then tokens per episode of ``--episode-steps`` steps for complete memory against
 steps (a head at h = 8), counted by tokenizing each step's prompt: presented, and prefilled with reuse.
 
     python benchmarks/prefix_reuse.py                           # tiny random Qwen2.5-VL (hidden 64, 2 layers)
-    python benchmarks/prefix_reuse.py --agent outputs/issue15/agent   # also the trained BabyAI-EB agent
+    python benchmarks/prefix_reuse.py --agent shipped           # also the shipped BabyAI-EB agent
 
 Last line: ``prefix_reuse_speedup_b8: VALUE`` (steady-state seconds per step without reuse / with it, B = 8).
 """
@@ -30,6 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from tiny_models import build_tiny_model, sample_observation  # noqa: E402
 
+from memctrl.agent.shipped import backbone_options, shipped_agent  # noqa: E402
 from memctrl.backbones.eb_prompts import eb_action_messages  # noqa: E402
 from memctrl.backbones.hf import HFBackbone  # noqa: E402
 from memctrl.backbones.prefix_cache import lead_texts, prefix_lengths  # noqa: E402
@@ -189,7 +190,11 @@ def main() -> None:
     parser.add_argument("--max-new-tokens", type=int, default=8)
     parser.add_argument("--episode-steps", type=int, nargs="+", default=[10, 20, 30])
     parser.add_argument("--horizon", type=int, default=8)
-    parser.add_argument("--agent", default=None, help="a trained agent directory (outputs/issue15/agent)")
+    parser.add_argument(
+        "--agent", default=None,
+        help="a trained agent directory, or 'shipped' (memctrl/agent/shipped); played with the options its "
+             "pretrain.json records",
+    )
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -230,9 +235,10 @@ def main() -> None:
                 )
 
     if args.agent:
-        kwargs = dict(prompt="compact", describe_observation=True, image_size=56, max_new_tokens=16)
-        plain, reusing = (HFBackbone(args.agent, prefix_cache=on, **kwargs) for on in (False, True))
-        label = f"trained agent {args.agent} (compact prompt), B = {args.batch}"
+        agent = shipped_agent() if args.agent == "shipped" else Path(args.agent)
+        options = backbone_options(agent)
+        plain, reusing = (HFBackbone(str(agent), prefix_cache=on, **options) for on in (False, True))
+        label = f"trained agent {agent} ({options['prompt']} prompt), B = {args.batch}"
         compare(label, plain, reusing, agent_steps(args.batch, args.steps))
 
     print(f"prefix_reuse_speedup_b{args.batch}: {speedup:.2f}")

@@ -22,3 +22,10 @@ def test_offline_throughput_reads_the_buffer_of_the_one_label_rule_it_trains():
     out = run_benchmark("offline_throughput.py", "--repeats", "1", "--steps", "3", "--episodes-per-subset", "6")
     assert re.search(r"^ram_over_memmap_bce_step: \d+\.\d\d$", out, re.M)
     assert re.search(r"offline_train_seconds: \d+\.\d\d\s*$", out)
+
+
+def test_prefix_reuse_plays_the_shipped_agent_with_the_options_it_was_trained_for():
+    out = run_benchmark("prefix_reuse.py", "--agent", "shipped", "--batch", "2", "--steps", "3",
+                        "--episode-steps", "2")  # fmt: skip
+    assert re.search(r"trained agent .*shipped \(lean prompt\), B = 2", out)
+    assert re.search(r"^prefix_reuse_speedup_b2: \d+\.\d\d$", out, re.M)
