@@ -4,6 +4,7 @@ counterfactual stage and policy iteration through ``train(cfg)``."""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -247,3 +248,15 @@ def test_a_run_recorded_before_online_algorithm_existed_is_still_reused(tmp_path
     pi = compose_toy(tmp_path, *PI[:2], "counterfactual.episodes_per_subset=1")
     with pytest.raises(StaleStageError, match="online.algorithm: 'reinforce' -> 'counterfactual'"):
         state.check_config({"online": stage_config(pi, "online")})
+
+
+def test_the_selection_script_refits_the_runs_own_round_0_head_exactly_and_scores_each_setting(pi_run):
+    out, _ = pi_run
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import cf_selection
+
+    rows, same = cf_selection.main(["--run", str(out), "--episodes", "1", "--settings", "4", "5"])
+    assert same
+    assert [label for label, _, _ in rows] == [
+        "the run's: weighting=priority, zero_weight=0.1", "weighting=priority, zero_weight=1.0", "weighting=loss, zero_weight=0.03"]  # fmt: skip
+    assert all(0.0 <= success <= 1.0 and 0.0 <= kept <= 1.0 for _, success, kept in rows)
