@@ -9,8 +9,8 @@ The run's own setting comes first, and its refit must equal the run's round-0 he
 
     python benchmarks/cf_selection.py --run runs/cf [--episodes 50]
 
-Every row is one fit scored on ``5 × --episodes`` val episodes; at 250 episodes a row's standard error is about
-3 points. The eval split is not played. Last line: ``cf_selection_best: SETTING``.
+Every row is ``--fit-seeds`` fits (the mean of their val successes), each scored on ``5 × --episodes`` val
+episodes; at 250 episodes one fit's standard error is about 3 points. The eval split is not played. Last line: ``cf_selection_best: SETTING``.
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ def main(argv: list[str] | None = None) -> tuple[list[tuple[str, float, float]],
     parser.add_argument("--run", type=Path, required=True, help="a finished counterfactual run directory")
     parser.add_argument("--episodes", type=int, default=50, help="val episodes per subset")
     parser.add_argument("--random-rate", type=float, default=0.35, help="the random reference gate's keep rate")
+    parser.add_argument("--fit-seeds", type=int, default=1, help="fits per setting (their mean is printed)")
     parser.add_argument("--settings", type=int, nargs="+", default=None, help="rows of SETTINGS to fit (default all)")
     args = parser.parse_args(argv)
     cfg = OmegaConf.load(args.run / "config.yaml")
@@ -85,16 +86,22 @@ def main(argv: list[str] | None = None) -> tuple[list[tuple[str, float, float]],
     for label, overrides, share in [own, *(row for row in chosen if row[1:] != own[1:])]:
         start = time.perf_counter()
         fitted = OmegaConf.merge(cfg, {"counterfactual": overrides | {"round_eval_episodes": args.episodes}})
-        torch.manual_seed(cfg.seed * 1_000_003)  # as round 0's fit is seeded
+        fits = []
         try:
-            head = fit_head(fitted, first_share(data, share, per_subset), backbone.embedding_dim)
+            for k in range(args.fit_seeds):  # fit seed k: the head's init and the batches; k = 0 is round 0's
+                seeded = OmegaConf.merge(fitted, {"seed": cfg.seed + k})
+                torch.manual_seed(seeded.seed * 1_000_003)  # as round 0's fit is seeded
+                head = fit_head(seeded, first_share(data, share, per_subset), backbone.embedding_dim)
+                fits.append((head, evaluate_round(fitted, backbone, head)))  # the same val episodes for every k
         except ConfigError as err:  # e.g. every Δ of the share is 0 and Δ = 0 weighs nothing
             print(f"  {label:40s} not fitted: {err}")
             continue
-        scores = evaluate_round(fitted, backbone, head)
-        rows.append((label, scores["val_success"], scores["val_keep_rate"]))
+        head = fits[0][0]
+        rows.append((label, sum(f[1]["val_success"] for f in fits) / len(fits),
+                     sum(f[1]["val_keep_rate"] for f in fits) / len(fits)))  # fmt: skip
+        each = ", ".join(f"{100 * f[1]['val_success']:.1f}" for f in fits)
         print(f"  {label:40s} val success {100 * rows[-1][1]:5.1f}%  kept {100 * rows[-1][2]:5.1f}%  "
-              f"({time.perf_counter() - start:.0f} s)", flush=True)  # fmt: skip
+              f"({each}; {time.perf_counter() - start:.0f} s)", flush=True)  # fmt: skip
         if overrides is recipe:  # the run's own setting must refit the run's round-0 head exactly
             saved = MemoryHead.from_pretrained(round_dir(args.run, 0) / "head").state_dict()
             same = all(torch.equal(saved[k], v) for k, v in head.state_dict().items())

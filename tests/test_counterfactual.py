@@ -255,7 +255,7 @@ def test_the_selection_script_refits_the_runs_own_round_0_head_exactly_and_score
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import cf_selection
 
-    rows, same = cf_selection.main(["--run", str(out), "--episodes", "1", "--settings", "4", "5"])
+    rows, same = cf_selection.main(["--run", str(out), "--episodes", "1", "--fit-seeds", "2", "--settings", "4", "5"])
     assert same
     assert [label for label, _, _ in rows] == [
         "the run's: weighting=priority, zero_weight=0.1", "weighting=priority, zero_weight=1.0", "weighting=loss, zero_weight=0.03"]  # fmt: skip
