@@ -128,6 +128,7 @@ def test_unplayable_responses_are_classified_as_embodiedbenchs_planner_does():
 
 
 def test_babyai_ebs_prompt_keeps_its_own_rules_apart_from_embodiedbenchs():
+    import memctrl.envs.babyai  # noqa: F401  (registers BabyAI-EB's skill rules, as playing it does)
     from memctrl.backbones import prompts
 
     text = prompts.episode_text(
@@ -139,6 +140,26 @@ def test_babyai_ebs_prompt_keeps_its_own_rules_apart_from_embodiedbenchs():
     assert (
         "Task Execution Example" not in text and "Multiple Instances" not in text
     )  # none of EB-ALFRED's text
+
+
+def test_each_action_set_gets_the_skill_rules_its_env_registered(monkeypatch):
+    from memctrl.backbones import prompts
+
+    alfred = ["find a Apple", "pick up the Apple", "open the Fridge", "slice the Apple"]
+    text = prompts.describe_skills(alfred)
+    assert "Find: go to the named object" in text and "Slice:" in text
+    assert "locked door" not in text and "Go through" not in text  # none of BabyAI-EB's rules
+    # A table registered by another env is chosen for the names it describes best; ties go to the first by name.
+    monkeypatch.setitem(
+        prompts.SKILL_RULES, "aaa_toy", {("slice",): "Slice: the toy's rule.", ("wave",): "Wave."}
+    )
+    assert "Slice: the toy's rule." not in prompts.describe_skills(alfred)  # EB's table describes all four
+    assert (
+        prompts.describe_skills(["slice the Apple", "wave the flag"]).count("•") == 3
+    )  # the toy's two + the end
+    assert "Slice: the toy's rule." in prompts.describe_skills(
+        ["slice the Apple"]
+    )  # a tie: aaa_toy sorts first
 
 
 # -- 4. Simulator exceptions ----------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ arrays, in placeholder order) are returned next to them for the processor.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from memctrl.backbones.compact_prompts import (
@@ -68,46 +68,17 @@ IMPORTANT_RULES = (
     "task, you may have to navigate there."
 )
 
-# Skill descriptions keyed by the action-name prefixes they describe. Only the skills whose prefix starts at least
-# one of the episode's action names are shown, so one table serves BabyAI-EB and EmbodiedBench's action sets.
-SKILLS: dict[tuple[str, ...], str] = {
-    (
-        "navigate to",
-    ): "Navigate to: go next to the named object or place. Only valid if it is in the scene; in some "
-    "worlds you must also know where it is: it is in your current view or in an observation you remember.",
-    ("find",): "Find: go to the named object or receptacle. Valid so long as it is present in the scene.",
-    (
-        "pick up",
-    ): "Pick up: pick up the named object. Only valid if you are next to it, your hands are empty, and it "
-    "is not inside a closed receptacle.",
-    (
-        "put down",
-    ): "Put down: put the object in hand down next to you or into the receptacle you are at. Only valid "
-    "while holding an object.",
-    (
-        "place at",
-    ): "Place: place the object in hand on the named receptacle. Only valid if you are next to the "
-    "receptacle and holding an object.",
-    ("drop",): "Drop: let go of the object in hand, without a guaranteed place for it.",
-    (
-        "open",
-    ): "Open: open the named door or receptacle. Only valid if it is closed and you are next to it; a locked "
-    "door opens only while you carry a key of its colour.",
-    ("close",): "Close: close the named door or receptacle. Only valid if it is open and you are next to it.",
-    (
-        "go through",
-    ): "Go through: walk through the named door into the next room. Only valid if the door is open and "
-    "you are next to it.",
-    (
-        "turn left",
-        "turn right",
-    ): "Turn left / Turn right: turn in place by 90 degrees to look in another direction.",
-    (
-        "turn on",
-        "turn off",
-    ): "Turn on / Turn off: switch the named object on or off. Only valid if you are next to it.",
-    ("slice",): "Slice: slice the named object. Only valid if it is sliceable and you are next to it.",
-}
+# Each action set's skill descriptions ("Action Descriptions and Validity Rules"), registered by the env package
+# that defines the actions (register_skill_rules) and keyed by the action-name prefixes each entry describes; the
+# core defines none. An episode's prompt shows the entries of the registered table that describes the most of its
+# action names (ties: the first table by name), in that table's order, for the skills that occur.
+SKILL_RULES: dict[str, dict[tuple[str, ...], str]] = {}
+
+
+def register_skill_rules(name: str, rules: Mapping[tuple[str, ...], str]) -> None:
+    """Register ``rules`` (action-name prefixes → the sentence describing them) as action set ``name``'s."""
+    SKILL_RULES[name] = dict(rules)
+
 
 GUIDELINES = (
     "## Guidelines\n"
@@ -144,9 +115,15 @@ def format_action_list(action_names: Sequence[str]) -> str:
 
 def describe_skills(action_names: Sequence[str]) -> str:
     """The "Action Descriptions and Validity Rules" block for the skills that occur in ``action_names``."""
+
+    def described(rules: Mapping[tuple[str, ...], str]) -> int:
+        return sum(any(name.startswith(prefixes) for prefixes in rules) for name in action_names)
+
+    tables = [SKILL_RULES[name] for name in sorted(SKILL_RULES)]
+    rules = max(tables, key=described) if tables else {}
     lines = [
         f"• {text}"
-        for prefixes, text in SKILLS.items()
+        for prefixes, text in rules.items()
         if any(name.startswith(prefixes) for name in action_names)
     ]
     lines.append("• An action that is not valid now fails, and the environment's feedback says why.")

@@ -11,6 +11,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from memctrl.backbones.prompts import register_skill_rules
 from memctrl.envs.embodiedbench_setup import (
     EmbodiedBenchSimulatorError,
     import_quietly,
@@ -27,6 +28,34 @@ MAX_EPISODE_STEPS = 30  # EmbodiedBench's _max_episode_steps (both simulators)
 MAX_INVALID_ACTIONS = 10  # EmbodiedBench's _max_invalid_actions (both simulators)
 INVALID_PLAN_ID = -1  # EmbodiedBench's planner code for "no executable action": no env step is taken
 EMPTY_PLAN_ID = -2  # EmbodiedBench's planner code for an empty plan: the episode ends
+
+# What MemCtrl's full prompt (``backbone.prompt=full``) says about EB-ALFRED's and EB-Habitat's skills; EmbodiedBench's
+# own prompts (``eb_alfred``, ``eb_habitat``) carry EmbodiedBench's text instead.
+SKILL_RULES: dict[tuple[str, ...], str] = {
+    ("navigate to",): "Navigate to: go next to the named object or place. Only valid if it is in the scene.",
+    ("find",): "Find: go to the named object or receptacle. Valid so long as it is present in the scene.",
+    (
+        "pick up",
+    ): "Pick up: pick up the named object. Only valid if you are next to it, your hands are empty, and "
+    "it is not inside a closed receptacle.",
+    (
+        "put down",
+    ): "Put down: put the object in hand down next to you or into the receptacle you are at. Only "
+    "valid while holding an object.",
+    (
+        "place at",
+    ): "Place: place the object in hand on the named receptacle. Only valid if you are next to the "
+    "receptacle and holding an object.",
+    ("drop",): "Drop: let go of the object in hand, without a guaranteed place for it.",
+    ("open",): "Open: open the named receptacle. Only valid if it is closed and you are next to it.",
+    ("close",): "Close: close the named door or receptacle. Only valid if it is open and you are next to it.",
+    (
+        "turn on",
+        "turn off",
+    ): "Turn on / Turn off: switch the named object on or off. Only valid if you are next to it.",
+    ("slice",): "Slice: slice the named object. Only valid if it is sliceable and you are next to it.",
+}
+register_skill_rules("embodiedbench", SKILL_RULES)
 
 
 def classify_unplayable(response: str) -> Literal["empty_plan", "output_format_error", "invalid_action"]:

@@ -18,12 +18,43 @@ from minigrid.core.actions import Actions
 from minigrid.core.constants import DIR_TO_VEC
 from minigrid.core.world_object import WorldObj
 
+from memctrl.backbones.prompts import register_skill_rules
+
 PICKABLE = ("ball", "box", "key")
 SKILL_KINDS = ("navigate to", "pick up", "put down", "open", "turn left", "turn right", "go through")
 # Skills whose effect no later view shows (a door passed, an object put down): memory is their only record.
 UNSEEN_EFFECT_SKILLS = ("go through the ", "put down")
 _SKILL = re.compile(r"^(" + "|".join(SKILL_KINDS) + r")(?: the (\w+ \w+)| the object in hand)?$")
 _DIRS = [tuple(int(c) for c in v) for v in DIR_TO_VEC]  # minigrid order: 0 east, 1 south, 2 west, 3 north
+
+# What the full prompt says about each skill (its "Action Descriptions and Validity Rules", memctrl.backbones.prompts).
+SKILL_RULES: dict[tuple[str, ...], str] = {
+    (
+        "navigate to",
+    ): "Navigate to: go next to the named object or place. Only valid if it is in the scene; in some "
+    "worlds you must also know where it is: it is in your current view or in an observation you remember.",
+    (
+        "pick up",
+    ): "Pick up: pick up the named object. Only valid if you are next to it, your hands are empty, and "
+    "it is not inside a closed receptacle.",
+    (
+        "put down",
+    ): "Put down: put the object in hand down next to you or into the receptacle you are at. Only "
+    "valid while holding an object.",
+    (
+        "open",
+    ): "Open: open the named door or receptacle. Only valid if it is closed and you are next to it; a "
+    "locked door opens only while you carry a key of its colour.",
+    (
+        "go through",
+    ): "Go through: walk through the named door into the next room. Only valid if the door is open "
+    "and you are next to it.",
+    (
+        "turn left",
+        "turn right",
+    ): "Turn left / Turn right: turn in place by 90 degrees to look in another direction.",
+}
+register_skill_rules("babyai_eb", SKILL_RULES)
 
 
 def parse_skill(action: str | None) -> tuple[str | None, str | None]:
