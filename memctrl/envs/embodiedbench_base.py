@@ -29,19 +29,17 @@ MAX_INVALID_ACTIONS = 10  # EmbodiedBench's _max_invalid_actions (both simulator
 INVALID_PLAN_ID = -1  # EmbodiedBench's planner code for "no executable action": no env step is taken
 EMPTY_PLAN_ID = -2  # EmbodiedBench's planner code for an empty plan: the episode ends
 
-# What MemCtrl's full prompt (``backbone.prompt=full``) says about EB-ALFRED's and EB-Habitat's skills; EmbodiedBench's
-# own prompts (``eb_alfred``, ``eb_habitat``) carry EmbodiedBench's text instead.
+# What MemCtrl's full prompt (``backbone.prompt=full``) says about EB-ALFRED's and EB-Habitat's skills, in
+# EmbodiedBench's terms (its system prompts' rules, in the second person); EmbodiedBench's own prompts
+# (``eb_alfred``, ``eb_habitat``) carry its text verbatim instead.
 SKILL_RULES: dict[tuple[str, ...], str] = {
     ("navigate to",): "Navigate to: go next to the named object or place. Only valid if it is in the scene.",
     ("find",): "Find: go to the named object or receptacle. Valid so long as it is present in the scene.",
     (
         "pick up",
-    ): "Pick up: pick up the named object. Only valid if you are next to it, your hands are empty, and "
-    "it is not inside a closed receptacle.",
-    (
-        "put down",
-    ): "Put down: put the object in hand down next to you or into the receptacle you are at. Only "
-    "valid while holding an object.",
+    ): "Pick up: pick up the named object. Only valid if you are close to it, hold no other object, "
+    "and it is not in a closed receptacle.",
+    ("put down",): "Put down: put the object in hand into a nearby receptacle. Only valid while holding one.",
     (
         "place at",
     ): "Place: place the object in hand on the named receptacle. Only valid if you are next to the "
