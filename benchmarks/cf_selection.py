@@ -21,14 +21,12 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from memctrl.errors import ConfigError
-from memctrl.evaluation import evaluate_gate
 from memctrl.factories import make_backbone, make_method_gate
 from memctrl.gates import make_gate
 from memctrl.heads import MemoryHead
-from memctrl.policy_iteration import evaluate_round, fit_head, load_rounds, round_dir
+from memctrl.policy_iteration import evaluate_round, fit_head, load_rounds, round_dir, val_rates
 
 # (label, counterfactual overrides, the share of each subset's episodes fitted on)
 SETTINGS = (
@@ -55,10 +53,8 @@ def references(cfg: DictConfig, backbone, episodes: int, random_rate: float) -> 
              ("head_hindsight (the run's)", make_method_gate(cfg, "head_hindsight", embedding_dim=backbone.embedding_dim))]  # fmt: skip
     rows = []
     for label, gate in gates:
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            records = evaluate_gate(cfg, gate, backbone, subsets=list(cfg.subsets), num_episodes=episodes)
-        rows.append((label, sum(r.success for r in records) / len(records),
-                     sum(r.kept for r in records) / max(1, sum(r.steps for r in records))))  # fmt: skip
+        rates = val_rates(cfg, gate, backbone, episodes=episodes)
+        rows.append((label, rates["val_success"], rates["val_keep_rate"]))
     return rows
 
 

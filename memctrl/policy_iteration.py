@@ -186,14 +186,23 @@ def evaluate_round(
     cfg: DictConfig, backbone: Any, head: MemoryHead, on_episode: Callable[[], None] | None = None
 ) -> dict[str, float]:
     """The head's val success and keep rate (deterministic, ``round_eval_episodes`` per subset)."""
-    from memctrl.evaluation import evaluate_gate
     from memctrl.gates import make_gate
+
+    return val_rates(cfg, make_gate("head", head=head), backbone, episodes=cfg.counterfactual.round_eval_episodes,
+                     on_episode=on_episode)  # fmt: skip
+
+
+def val_rates(
+    cfg: DictConfig, gate: Any, backbone: Any, *, episodes: int, on_episode: Callable[[], None] | None = None
+) -> dict[str, float]:
+    """``gate``'s success and keep rate on ``episodes`` val episodes per subset, played deterministically."""
+    from memctrl.evaluation import evaluate_gate
 
     val = cfg.copy()
     val.eval.split = "val"
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        records = evaluate_gate(val, make_gate("head", head=head), backbone, subsets=list(cfg.subsets),
-                                num_episodes=cfg.counterfactual.round_eval_episodes, on_episode=on_episode)  # fmt: skip
+        records = evaluate_gate(val, gate, backbone, subsets=list(cfg.subsets), num_episodes=episodes,
+                                on_episode=on_episode)  # fmt: skip
     return {"val_success": sum(r.success for r in records) / len(records),
             "val_keep_rate": sum(r.kept for r in records) / max(1, sum(r.steps for r in records))}  # fmt: skip
 
