@@ -5,7 +5,8 @@ round-0 branched episodes (``D/counterfactual/round_0``) and its config. Each ro
 as the stage does (``memctrl.policy_iteration.fit_head``, seeded as round 0 is) with one setting changed, then
 plays it on the val split (``--episodes`` per subset, deterministic head, ``evaluate_round``). Reference rows play
 complete memory, the random gate at ``--random-rate``, ``rule`` and the run's μ_hindsight on the same val episodes.
-The run's own setting comes first, and its refit must equal the run's round-0 head exactly (printed).
+The run's own setting comes first, and its refit must equal the run's round-0 head exactly, or the script stops;
+it also stops on a run whose counterfactual stage is unfinished or whose recorded files have changed.
 
     python benchmarks/cf_selection.py --run runs/cf [--episodes 50]
 
@@ -27,6 +28,7 @@ from memctrl.factories import make_backbone, make_method_gate
 from memctrl.gates import make_gate
 from memctrl.heads import MemoryHead
 from memctrl.policy_iteration import evaluate_round, fit_head, load_rounds, round_dir, val_rates
+from memctrl.rundir import ArtifactError, RunState
 
 # (label, counterfactual overrides, the share of each subset's episodes fitted on)
 SETTINGS = (
@@ -66,6 +68,14 @@ def main(argv: list[str] | None = None) -> tuple[list[tuple[str, float, float]],
     parser.add_argument("--fit-seeds", type=int, default=1, help="fits per setting (their mean is printed)")
     parser.add_argument("--settings", type=int, nargs="+", default=None, help="rows of SETTINGS to fit (default all)")
     args = parser.parse_args(argv)
+    state = RunState(args.run)
+    if not state.is_done("counterfactual"):
+        raise SystemExit(f"{args.run}: no finished counterfactual stage in its state.json; finish the run first")
+    try:  # the round-0 episodes and the heads read below are the files the run recorded
+        for stage in ("offline", "counterfactual"):
+            state.verify(stage)
+    except ArtifactError as err:
+        raise SystemExit(str(err)) from err
     cfg = OmegaConf.load(args.run / "config.yaml")
     cfg.progress, cfg.output_dir = False, str(args.run)
     cfg.eval.split = "val"
@@ -102,6 +112,11 @@ def main(argv: list[str] | None = None) -> tuple[list[tuple[str, float, float]],
             saved = MemoryHead.from_pretrained(round_dir(args.run, 0) / "head").state_dict()
             same = all(torch.equal(saved[k], v) for k, v in head.state_dict().items())
             print(f"  (refit with the run's setting: the same head as its round 0: {same})")
+            if not same:
+                raise SystemExit(
+                    f"refitting {args.run}'s round 0 with its own setting did not reproduce its head: this code or "
+                    f"machine fits differently from the run's, so the rows would not rank settings for that run"
+                )
     print("references on the same val episodes:")
     for label, success, kept in references(cfg, backbone, args.episodes, args.random_rate):
         print(f"  {label:40s} val success {100 * success:5.1f}%  kept {100 * kept:5.1f}%")

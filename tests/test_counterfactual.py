@@ -260,3 +260,18 @@ def test_the_selection_script_refits_the_runs_own_round_0_head_exactly_and_score
     assert [label for label, _, _ in rows] == [
         "the run's: weighting=priority, zero_weight=0.1", "weighting=priority, zero_weight=1.0", "weighting=loss, zero_weight=0.03"]  # fmt: skip
     assert all(0.0 <= success <= 1.0 and 0.0 <= kept <= 1.0 for _, success, kept in rows)
+
+
+def test_the_selection_script_refuses_a_run_whose_round_0_episodes_changed(pi_run, tmp_path):
+    import shutil
+
+    out, _ = pi_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy, ignore=shutil.ignore_patterns("run.lock"))
+    damaged = next(p for p in sorted((copy / "counterfactual" / "round_0").rglob("*")) if p.is_file() and p.stat().st_size)
+    damaged.write_bytes(damaged.read_bytes()[:-1])
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import cf_selection
+
+    with pytest.raises(SystemExit, match="written by the finished 'counterfactual' stage"):
+        cf_selection.main(["--run", str(copy), "--episodes", "1", "--settings", "4"])
