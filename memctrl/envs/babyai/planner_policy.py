@@ -35,26 +35,23 @@ condition it saw and the goals it finished, so memory selection matters to it.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from memctrl.envs.babyai.instructions import (
-    FitsKey,
     ForPurpose,
     Goal,
     Instruction,
     It,
-    Named,
-    OpensDoor,
-    Ref,
     SameRoomAs,
     StartRoom,
     StartSide,
     parse_instruction,
 )
+from memctrl.envs.babyai.knowledge import Knowledge, instruction_refs, resolve
 from memctrl.memory import MemoryEntry
 
 PUT_DOWN = "put down the object in hand"
@@ -85,53 +82,6 @@ class PlannerConfig:
         for name in ("p_random_action", "p_hallucinate", "p_distract", "max_distraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be a probability in [0, 1]")
-
-
-@dataclass
-class _Knowledge:
-    """What one call knows: the current observation plus the context, nothing else."""
-
-    objects: dict[str, dict]  # name -> its latest sighting
-    in_view: dict[str, dict]  # name -> sighting in the current observation
-    start: dict | None  # the step-0 observation, when at hand
-    rooms_visited: set
-    succeeded: list[tuple[str, dict]]  # (action, observation it was taken from), valid actions in context
-    carrying: str | None
-    env_step: int
-    gone_through: list[str] = field(default_factory=list)  # doors, oldest first
-
-    @classmethod
-    def build(cls, observation: dict, context: Sequence[MemoryEntry]) -> _Knowledge:
-        objects: dict[str, dict] = {}
-        start = observation if observation["env_step"] == 0 else None
-        rooms, succeeded = {observation["agent_room"]}, []
-        for entry in sorted(context, key=lambda e: e.step):
-            obs = entry.observation
-            objects.update((o["name"], o) for o in obs["objects"])
-            rooms.add(obs["agent_room"])
-            start = obs if obs["env_step"] == 0 else start
-            if entry.success:
-                succeeded.append((entry.action, obs))
-        objects.update((o["name"], o) for o in observation["objects"])
-        gone = [a[len("go through the ") :] for a, _ in succeeded if a.startswith("go through the ")]
-        return cls(
-            objects=objects,
-            in_view={o["name"]: o for o in observation["objects"]},
-            start=start,
-            rooms_visited=rooms,
-            succeeded=succeeded,
-            carrying=observation["carrying"],
-            env_step=observation["env_step"],
-            gone_through=gone,
-        )
-
-    def facing(self, name: str) -> bool:
-        """``name`` is in the cell right ahead."""
-        obj = self.in_view.get(name)
-        return obj is not None and obj["direction"] == "ahead" and obj["distance"] == 1
-
-    def did(self, action: str) -> bool:
-        return any(a == action for a, _ in self.succeeded)
 
 
 @lru_cache(maxsize=1024)
@@ -192,7 +142,7 @@ class ContextPlanner:
             goal)``: ``goal`` is the goal it pursues, its objects resolved (``"pick up the red ball"``), or
             ``"explore"``; ``None`` when an imperfection chose the action.
         """
-        knowledge = _Knowledge.build(observation, context)
+        knowledge = Knowledge.build(observation, context)
         parsed = _parse(instruction)
         # One draw decides the imperfection, so the generator advances the same way whatever is planned.
         draw = self.rng.random()
@@ -230,10 +180,12 @@ class ContextPlanner:
         names = set(parsed.mentioned_names())
         types = {"door"} | {
             ref.type
-            for ref in _refs(parsed)
+            for ref in instruction_refs(parsed)
             if isinstance(ref, ForPurpose | StartSide | SameRoomAs | StartRoom)
         }
-        if observation["env_step"] == 0 and any(isinstance(r, StartSide | StartRoom) for r in _refs(parsed)):
+        if observation["env_step"] == 0 and any(
+            isinstance(r, StartSide | StartRoom) for r in instruction_refs(parsed)
+        ):
             return True
         remembered = {o["name"] for entry in context for o in entry.observation["objects"]}
         return any(
@@ -241,7 +193,7 @@ class ContextPlanner:
         )  # fmt: skip
 
     # ---- planning ----
-    def _plan(self, parsed: Instruction, k: _Knowledge) -> tuple[tuple[str, str], str]:
+    def _plan(self, parsed: Instruction, k: Knowledge) -> tuple[tuple[str, str], str]:
         """``((action, reason), goal)``: ``goal`` is the current goal with its resolved objects (``"pick up the
         red ball"``, ``"put the red ball next to the blue box"``), or ``"explore"`` while an object it needs or
         the instruction's condition is not yet known."""
@@ -265,16 +217,16 @@ class ContextPlanner:
         goal, (target, fixed) = goals[current], targets[current]
         return self._act_goal(goal, target, fixed, k, later_open), _goal_text(goal.verb, target, fixed, k)
 
-    def _resolve_all(self, goals: tuple[Goal, ...], k: _Knowledge) -> list[tuple[str | None, str | None]]:
+    def _resolve_all(self, goals: tuple[Goal, ...], k: Knowledge) -> list[tuple[str | None, str | None]]:
         out, previous = [], None
         for goal in goals:
-            target = previous if isinstance(goal.obj, It) else _resolve(goal.obj, k)
-            fixed = _resolve(goal.fixed, k) if goal.fixed is not None else None
+            target = previous if isinstance(goal.obj, It) else resolve(goal.obj, k)
+            fixed = resolve(goal.fixed, k) if goal.fixed is not None else None
             out.append((target, fixed))
             previous = target
         return out
 
-    def _done(self, goal: Goal, target: str | None, fixed: str | None, k: _Knowledge) -> bool:
+    def _done(self, goal: Goal, target: str | None, fixed: str | None, k: Knowledge) -> bool:
         if target is None:
             return False
         if goal.verb == "pick up":
@@ -292,7 +244,7 @@ class ContextPlanner:
         )  # fmt: skip
 
     def _act_goal(
-        self, goal: Goal, target: str | None, fixed: str | None, k: _Knowledge, avoid: set[str]
+        self, goal: Goal, target: str | None, fixed: str | None, k: Knowledge, avoid: set[str]
     ) -> tuple[str, str]:
         verb = goal.verb
         if verb == "put" and target is not None and k.carrying == target:
@@ -317,7 +269,7 @@ class ContextPlanner:
             return f"navigate to the {target}", f"I go to the {target} to open it."
         return self._fetch(target, k, avoid, f"I need the {target}.")  # pick up (or put, before holding it)
 
-    def _fetch(self, name: str, k: _Knowledge, avoid: set[str], why: str) -> tuple[str, str]:
+    def _fetch(self, name: str, k: Knowledge, avoid: set[str], why: str) -> tuple[str, str]:
         if name not in k.objects:
             return self._explore(k, avoid, why + f" I have not seen the {name}; I explore.")
         if not k.facing(name):
@@ -326,7 +278,7 @@ class ContextPlanner:
             return PUT_DOWN, why + f" I put down the {k.carrying} to free my hands."
         return f"pick up the {name}", why + f" I pick up the {name}."
 
-    def _explore(self, k: _Knowledge, avoid: set[str], why: str) -> tuple[str, str]:
+    def _explore(self, k: Knowledge, avoid: set[str], why: str) -> tuple[str, str]:
         doors = {n: o for n, o in k.objects.items() if o["type"] == "door" and n not in avoid}
         for name, door in doors.items():
             if door["state"] == "locked" and (k.carrying == _key(name) or _key(name) in k.objects):
@@ -359,7 +311,7 @@ class ContextPlanner:
         return f"turn {side}", why + " I look around."
 
 
-def _goal_text(verb: str, target: str | None, fixed: str | None, k: _Knowledge) -> str:
+def _goal_text(verb: str, target: str | None, fixed: str | None, k: Knowledge) -> str:
     """The current goal in words, with the objects it resolved; :data:`EXPLORE` while the one it acts on next is
     unknown (an unresolved reference, an object not yet seen, the put's place not yet seen)."""
     if target is None:
@@ -369,42 +321,3 @@ def _goal_text(verb: str, target: str | None, fixed: str | None, k: _Knowledge) 
     if target not in k.objects:
         return EXPLORE
     return f"{'pick up' if verb == 'put' else verb} the {target}"  # a put's object is fetched first
-
-
-def _refs(parsed: Instruction) -> list[Ref]:
-    refs: list[Ref] = []
-    for goal in (*parsed.goals, *parsed.otherwise):
-        refs += [goal.obj] + ([goal.fixed] if goal.fixed is not None else [])
-    return refs
-
-
-def _resolve(ref: Ref, k: _Knowledge) -> str | None:
-    """The name ``ref`` stands for, from what the planner knows (``None``: cannot tell yet)."""
-    if isinstance(ref, Named):
-        return ref.name
-    if isinstance(ref, OpensDoor):
-        return f"{ref.color} key"
-    if isinstance(ref, FitsKey):
-        return f"{ref.color} door"
-    if isinstance(ref, ForPurpose):
-        return next((n for n, o in k.objects.items() if o["type"] == ref.type), None)
-    if isinstance(ref, StartSide):
-        if k.start is None:
-            return None
-        return next(
-            (o["name"] for o in k.start["objects"] if o["type"] == ref.type and o["direction"] == ref.side),
-            None,
-        )
-    if isinstance(ref, SameRoomAs):
-        anchor = k.objects.get(ref.anchor.name)
-        if anchor is None:
-            return None
-        return next(
-            (n for n, o in k.objects.items() if o["type"] == ref.type and o["room"] == anchor["room"]), None
-        )
-    if isinstance(ref, StartRoom):
-        if k.start is None:
-            return None
-        room = k.start["agent_room"]
-        return next((n for n, o in k.objects.items() if o["type"] == ref.type and o["room"] == room), None)
-    return None
