@@ -37,13 +37,13 @@ from typing import Any
 import numpy as np
 import torch
 from PIL import Image
-from transformers import AutoModelForImageTextToText, AutoProcessor, GenerationConfig, LogitsProcessorList
+from transformers import GenerationConfig, LogitsProcessorList
 
-from memctrl.backbones import attention, prompts
+from memctrl.backbones import prompts
 from memctrl.backbones.decoding import parse_yes_no
 from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS, eb_action_messages, eb_embed_messages, eb_span_text
 from memctrl.backbones.embedding_span import context_ends, pool_span, span_ends
-from memctrl.backbones.hf_options import DTYPES, HF_KEYS, HFOptions, load_model_config
+from memctrl.backbones.hf_options import HF_KEYS, HFOptions, load_frozen_model, load_model_config
 from memctrl.backbones.json_schema import SchemaConstraint
 from memctrl.backbones.prefix_cache import CachedBatch, PrefixCache
 from memctrl.memory import MemoryEntry
@@ -102,33 +102,8 @@ class HFBackbone:
             )
         self.embedding_layer = embedding_layer
 
-        self.processor = AutoProcessor.from_pretrained(model, trust_remote_code=opts.trust_remote_code)
-        # Decoder-only batches pad on the left, so every row's last position is its last prompt token.
-        self.processor.tokenizer.padding_side = "left"
-        attn_implementation = opts.attn_implementation
-        if attn_implementation is None and torch.device(opts.device).type == "cpu":
-            attn_implementation = attention.NAME
-        self.model = AutoModelForImageTextToText.from_pretrained(
-            model,
-            config=config,
-            dtype=DTYPES[opts.dtype],
-            attn_implementation=attn_implementation,
-            trust_remote_code=opts.trust_remote_code,
-        ).to(opts.device)
-        # Frozen: no gradients, no dropout; every forward below also runs under inference_mode.
-        self.model.requires_grad_(False).eval()
+        self.processor, self.model, self._eos_ids, self._pad_id = load_frozen_model(opts, config)
         self.image_token_id: int = config.image_token_id
-        generation = self.model.generation_config
-        eos = (
-            generation.eos_token_id
-            if generation.eos_token_id is not None
-            else self.processor.tokenizer.eos_token_id
-        )
-        self._eos_ids = [eos] if isinstance(eos, int) else list(eos)
-        pad = generation.pad_token_id
-        if pad is None:
-            pad = self.processor.tokenizer.pad_token_id
-        self._pad_id = pad if pad is not None else self._eos_ids[0]
         self.prefix_cache = (
             PrefixCache(self.model, self.processor.tokenizer, embedding_layer) if opts.prefix_cache else None
         )

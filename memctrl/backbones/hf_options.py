@@ -1,6 +1,7 @@
 """What an ``HFBackbone`` is built with: :class:`HFOptions`, the one list of its options (the keys a ``backbone:``
-block of kind ``"hf"`` may set, which configs/backbone/hf.yaml holds, tested), checked when they are made; and
-:func:`load_model_config`, which loads a checkpoint's config and says why one cannot be the agent."""
+block of kind ``"hf"`` may set, which configs/backbone/hf.yaml holds, tested), checked when they are made;
+:func:`load_model_config`, which loads a checkpoint's config and says why one cannot be the agent; and
+:func:`load_frozen_model`, which loads the processor and the frozen model those options ask for."""
 
 from __future__ import annotations
 
@@ -9,9 +10,17 @@ from pathlib import Path
 from typing import Literal
 
 import torch
-from transformers import AttentionInterface, AutoConfig, PretrainedConfig
+from transformers import (
+    AttentionInterface,
+    AutoConfig,
+    AutoModelForImageTextToText,
+    AutoProcessor,
+    PretrainedConfig,
+    ProcessorMixin,
+)
 from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES
 
+from memctrl.backbones import attention
 from memctrl.backbones.compact_prompts import COMPACT_STYLES
 from memctrl.backbones.eb_prompts import EB_PROMPT_ENVS
 from memctrl.backbones.json_schema import import_xgrammar
@@ -148,6 +157,33 @@ def load_model_config(model: str, trust_remote_code: bool) -> PretrainedConfig:
     config = _load_config(model, trust_remote_code)
     _check_image_text_to_text(model, config, trust_remote_code)
     return config
+
+
+def load_frozen_model(
+    opts: HFOptions, config: PretrainedConfig
+) -> tuple[ProcessorMixin, torch.nn.Module, list[int], int]:
+    """The processor (padding on the left), the frozen model in eval mode on ``opts.device``, the end-of-sequence
+    ids and the padding id that ``opts`` and ``config`` (from :func:`load_model_config`) ask for."""
+    processor = AutoProcessor.from_pretrained(opts.model, trust_remote_code=opts.trust_remote_code)
+    # Decoder-only batches pad on the left, so every row's last position is its last prompt token.
+    processor.tokenizer.padding_side = "left"
+    attn_implementation = opts.attn_implementation
+    if attn_implementation is None and torch.device(opts.device).type == "cpu":
+        attn_implementation = attention.NAME
+    model = AutoModelForImageTextToText.from_pretrained(
+        opts.model,
+        config=config,
+        dtype=DTYPES[opts.dtype],
+        attn_implementation=attn_implementation,
+        trust_remote_code=opts.trust_remote_code,
+    ).to(opts.device)
+    # Frozen: no gradients, no dropout; every forward of HFBackbone also runs under inference_mode.
+    model.requires_grad_(False).eval()
+    generation = model.generation_config
+    eos = generation.eos_token_id if generation.eos_token_id is not None else processor.tokenizer.eos_token_id
+    eos_ids = [eos] if isinstance(eos, int) else list(eos)
+    pad = generation.pad_token_id if generation.pad_token_id is not None else processor.tokenizer.pad_token_id
+    return processor, model, eos_ids, pad if pad is not None else eos_ids[0]
 
 
 def _load_config(model: str, trust_remote_code: bool):
