@@ -4,6 +4,7 @@ agent played through HFBackbone exactly as any checkpoint. The toy run trains on
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -208,8 +209,26 @@ def test_a_finished_agent_is_reused_not_retrained(toy_run, monkeypatch, capsys):
     weights = toy_run / AGENT_DIR / "model.safetensors"
     before = weights.stat().st_mtime_ns
     monkeypatch.setattr(data, "encode", lambda *a, **k: pytest.fail("a finished agent was retrained"))
-    assert pretrain(toy_config(steps=TOY_STEPS * 2), toy_run, seed=0, progress=False) == toy_run / AGENT_DIR
+    assert pretrain(toy_config(steps=TOY_STEPS), toy_run, seed=0, progress=False) == toy_run / AGENT_DIR
     assert weights.stat().st_mtime_ns == before and "reusing the finished agent" in capsys.readouterr().out
+
+
+def test_other_settings_stop_a_reuse_or_a_resume_naming_each_changed_key(toy_run, tmp_path, monkeypatch):
+    from memctrl.errors import ConfigError
+
+    weights = toy_run / AGENT_DIR / "model.safetensors"
+    before = weights.read_bytes()
+    monkeypatch.setattr(data, "encode", lambda *a, **k: pytest.fail("a run with other settings trained"))
+    with pytest.raises(ConfigError, match=r"steps: 12 -> 24.*nothing was changed"):
+        pretrain(toy_config(steps=TOY_STEPS * 2), toy_run, seed=0, progress=False)
+    assert weights.read_bytes() == before
+    # An unfinished run: its checkpoint records the settings too (the seed among them).
+    shutil.copytree(toy_run / WORK_DIR, tmp_path / WORK_DIR)
+    checkpoint = (tmp_path / WORK_DIR / "checkpoint.pt").read_bytes()
+    with pytest.raises(ConfigError, match=r"lr: .* -> 0\.5; seed: 0 -> 1"):
+        pretrain(toy_config(steps=TOY_STEPS, lr=0.5), tmp_path, seed=1, progress=False)
+    assert (tmp_path / WORK_DIR / "checkpoint.pt").read_bytes() == checkpoint
+    assert not (tmp_path / AGENT_DIR).exists()
 
 
 # --- the agent through HFBackbone ----------------------------------------------------------------------------------

@@ -10,7 +10,9 @@ any hub checkpoint. An ``agent/`` that holds a finished agent (its ``pretrain.js
 Crash safety: the processor (vocabulary) is saved before the first step and the model, optimizer and step every
 ``checkpoint_every`` steps into ``<output_dir>/pretrain/``, atomically; a killed run resumes at the step of its
 last checkpoint and, because batches are a fixed function of ``(seed, step)`` (``data.draw_chunk``), goes on with
-the batches it would have seen. ``agent/`` appears in one rename, so it is never half written.
+the batches it would have seen. ``agent/`` appears in one rename, so it is never half written. The checkpoint and
+the finished agent's summary record the settings (the ``pretrain:`` block and the seed): resuming or reusing with
+other settings stops, naming each changed key, and changes nothing.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from omegaconf import OmegaConf
 from tqdm import tqdm
 from transformers import AutoProcessor
 from transformers.utils import logging as hf_logging
@@ -36,7 +39,9 @@ from memctrl.agent.tokenizer import build_tokenizer
 from memctrl.backbones.decoding import decode_plan
 from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
 from memctrl.envs.memory_env import EMPTY_PLAN
+from memctrl.errors import ConfigError
 from memctrl.progress import StageProgress
+from memctrl.rundir import flatten
 
 AGENT_DIR, WORK_DIR = "agent", "pretrain"
 STAGE = "pretrain"
@@ -74,7 +79,10 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
     """
     output_dir = Path(output_dir)
     agent_dir, work = output_dir / AGENT_DIR, output_dir / WORK_DIR
+    settings = _settings(cfg, seed)
     if is_finished(agent_dir):
+        summary = json.loads((agent_dir / SUMMARY).read_text())
+        _check_settings(summary.get("settings"), settings, agent_dir, "reused")
         print(f"[pretrain] reusing the finished agent in {agent_dir}")
         return agent_dir
     if cfg.image_size != 7 * cfg.model.patch_size:
@@ -109,6 +117,7 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
     step, losses, elapsed, history = 0, [], 0.0, []
     if checkpoint.is_file():
         state = load_checkpoint(checkpoint, STAGE)
+        _check_settings(state.get("settings"), settings, checkpoint, "resumed")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         step, losses, elapsed = int(state["step"]), list(state["losses"]), float(state["elapsed"])
@@ -155,12 +164,14 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
             history.append(_validate(model, processor, cfg, work, step, seed))
             model.train()
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-            _checkpoint(checkpoint, model, optimizer, step, losses, time.perf_counter() - start, history)
+            _checkpoint(
+                checkpoint, model, optimizer, step, losses, time.perf_counter() - start, history, settings
+            )
     if by_clock and step < cfg.steps:  # the clock ended it: the budget is spent
         bar.update(bar.total - bar.done, note=f"step {step}")
     bar.close()
     seconds = time.perf_counter() - start
-    _checkpoint(checkpoint, model, optimizer, step, losses, seconds, history)
+    _checkpoint(checkpoint, model, optimizer, step, losses, seconds, history, settings)
     final = _validate(model, processor, cfg, work, step, seed) if cfg.val_episodes else {}
     summary = {
         "steps": step,
@@ -176,6 +187,7 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         "backbone": agent_backbone_kwargs(cfg),
         "init_from": str(start_from) if start_from is not None else None,
         "torch_threads": cfg.torch_threads,
+        "settings": json.dumps(settings, sort_keys=True),  # what _check_settings compares on reuse
     }
     staging = output_dir / f".{AGENT_DIR}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
@@ -231,8 +243,35 @@ def _snapshot(model, processor, cfg: Any, directory: Path):
     return HFBackbone(str(directory), **agent_backbone_kwargs(cfg))
 
 
+def _settings(cfg: Any, seed: int) -> dict[str, Any]:
+    """The settings a run is made of, as flat dotted keys: the ``pretrain:`` block and the seed."""
+    plain = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
+    return {"seed": seed, **flatten(plain)}
+
+
+def _check_settings(recorded: str | None, settings: dict[str, Any], where: Path, verb: str) -> None:
+    """Stop when ``where`` was made with other settings than ``settings``; a file written before settings were
+    recorded (2026-12-24) is resumed or reused with a printed note."""
+    if recorded is None:
+        print(
+            f"[pretrain] {where} records no settings (written before they were recorded); {verb} with these"
+        )
+        return
+    old = json.loads(recorded)
+    changed = [
+        f"{k}: {old.get(k, '<unset>')!r} -> {settings.get(k, '<unset>')!r}"
+        for k in sorted(old.keys() | settings.keys())
+        if old.get(k) != settings.get(k)
+    ]
+    if changed:
+        raise ConfigError(
+            f"{where} was made with other settings than this run's ({'; '.join(changed)}); nothing was changed. "
+            f"Rerun with the recorded settings to resume or reuse it, or give another output_dir"
+        )
+
+
 def _checkpoint(
-    path: Path, model, optimizer, step: int, losses: list[float], elapsed: float, history
+    path: Path, model, optimizer, step: int, losses: list[float], elapsed: float, history, settings
 ) -> None:
     state = {
         "step": step,
@@ -241,6 +280,7 @@ def _checkpoint(
         "losses": losses,
         "elapsed": elapsed,
         "history": json.dumps(history),
+        "settings": json.dumps(settings, sort_keys=True),
     }
     save_checkpoint(path, state)
 
