@@ -39,7 +39,7 @@ from memctrl.factories import log_metrics, make_backbone, make_memory_env, make_
 from memctrl.gates import rate_after_first
 from memctrl.methods import METHODS, evaluation_order
 from memctrl.metrics import EpisodeRecord, paired_comparisons, summarize
-from memctrl.parallel import run_jobs
+from memctrl.parallel import run_jobs, worker_pool
 from memctrl.progress import StageProgress
 from memctrl.report import training_protocol, write_results
 from memctrl.rundir import RunDir, RunState, digest, local_model_dir
@@ -118,34 +118,36 @@ def _evaluate(
     tag = "unlimited" if cfg.memory.horizon is None else f"h{cfg.memory.horizon}"
     tag = tag if cfg.eval.split == "eval" else f"{cfg.eval.split}_{tag}"
     out: dict[str, dict] = {}
-    for method in evaluation_order(methods):  # a random control copies its head's keep rate: heads go first
-        keep_rate = control_keep_rate(method, out)
-        key = cache_key(cfg, method, keep_rate)
-        path = run.eval_cache(tag) / f"{method}.json"
-        final = run.eb_results(tag, cfg.env.kind, eb_model_name(cfg.backbone), method)
-        cached = _read_cached(path)
-        # A summary goes with its episode files: one without them (an older layout's run) is evaluated again.
-        if cached is not None and cached.get("key") == key and final.is_dir():
-            out[method] = cached["summary"]
-            bar.update(len(cfg.subsets) * cfg.eval.episodes)
-            continue
-        if cached is not None:
-            log.info("re-evaluating %s: %s was computed with other settings or another head, or its episode "
-                     "files are not at %s", method, path, final)  # fmt: skip
-        staging = final.with_name(f".{final.name}.partial")
-        shutil.rmtree(staging, ignore_errors=True)  # a killed evaluation's leftovers
-        if cfg.collector.num_workers > 1:
-            jobs = [(method, keep_rate, [subset], staging) for subset in cfg.subsets]
-        else:
-            jobs = [(method, keep_rate, list(cfg.subsets), staging)]
-        sizes = [len(job[2]) * cfg.eval.episodes for job in jobs]
-        parts = run_jobs(cfg, evaluate_method, jobs, backbone, on_episode=bar.tick, sizes=sizes, on_done=bar.update)
-        records = [r for part in parts for r in part]
-        out[method] = summarize(records, cfg.subsets)
-        path.unlink(missing_ok=True)  # never a summary beside the directory of another evaluation
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(staging, final)
-        atomic_write_text(path, json.dumps({"key": key, "summary": out[method]}))
+    with worker_pool(cfg) as pool:  # one set of workers for every method
+        for method in evaluation_order(methods):  # a random control copies its head's keep rate: heads go first
+            keep_rate = control_keep_rate(method, out)
+            key = cache_key(cfg, method, keep_rate)
+            path = run.eval_cache(tag) / f"{method}.json"
+            final = run.eb_results(tag, cfg.env.kind, eb_model_name(cfg.backbone), method)
+            cached = _read_cached(path)
+            # A summary goes with its episode files: one without them (an older layout's run) is evaluated again.
+            if cached is not None and cached.get("key") == key and final.is_dir():
+                out[method] = cached["summary"]
+                bar.update(len(cfg.subsets) * cfg.eval.episodes)
+                continue
+            if cached is not None:
+                log.info("re-evaluating %s: %s was computed with other settings or another head, or its episode "
+                         "files are not at %s", method, path, final)  # fmt: skip
+            staging = final.with_name(f".{final.name}.partial")
+            shutil.rmtree(staging, ignore_errors=True)  # a killed evaluation's leftovers
+            if cfg.collector.num_workers > 1:
+                jobs = [(method, keep_rate, [subset], staging) for subset in cfg.subsets]
+            else:
+                jobs = [(method, keep_rate, list(cfg.subsets), staging)]
+            sizes = [len(job[2]) * cfg.eval.episodes for job in jobs]
+            parts = run_jobs(cfg, evaluate_method, jobs, backbone, on_episode=bar.tick, sizes=sizes, on_done=bar.update,
+                             pool=pool)
+            records = [r for part in parts for r in part]
+            out[method] = summarize(records, cfg.subsets)
+            path.unlink(missing_ok=True)  # never a summary beside the directory of another evaluation
+            shutil.rmtree(final, ignore_errors=True)
+            os.replace(staging, final)
+            atomic_write_text(path, json.dumps({"key": key, "summary": out[method]}))
     return {m: out[m] for m in methods}
 
 
