@@ -9,7 +9,7 @@ defaults:
 output_dir: outputs/counterfactual
 counterfactual:                       # chosen on the val split (docs/counterfactual.md)
   episodes_per_subset: 200            # branched train episodes per subset
-  weighting: loss                     # uniform draws, BCE weighted by |Δ|
+  weighting: priority                 # draws ∝ |Δ| (PrioritizedSampler), plain BCE: the val choice (cf_selection.py)
 eval:
   methods: [none, complete, novelty, rule, head_paper, head_hindsight, head_rl, head_counterfactual,
             random_hindsight, random_rl, random_counterfactual, random1_hindsight, random1_rl,
