@@ -14,12 +14,11 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from memctrl.agent.pretrain import SUMMARY
 from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
 from memctrl.envs.memory_env import MemoryControlEnv
 
 GATES = {"complete": 1.0, "none": 0.0}
-
-SUMMARY = "pretrain.json"  # what a finished pretraining run writes last into the agent directory
 
 
 def success_rates(
