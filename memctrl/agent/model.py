@@ -27,6 +27,7 @@ from transformers import (
 from memctrl.agent.tokenizer import CHAT_TEMPLATE, END, IMAGE, PAD
 
 VIEW_TILES = 7  # BabyAI's agent view is 7 × 7 cells
+SUMMARY = "pretrain.json"  # what a finished pretraining run writes last into the agent directory
 
 
 def build_agent(

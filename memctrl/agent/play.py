@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from memctrl.agent.pretrain import SUMMARY
+from memctrl.agent.model import SUMMARY
 from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
 from memctrl.envs.memory_env import MemoryControlEnv
 

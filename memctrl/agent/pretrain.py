@@ -32,7 +32,7 @@ from transformers import AutoProcessor
 from transformers.utils import logging as hf_logging
 
 from memctrl.agent import data
-from memctrl.agent.model import build_agent, parameter_count
+from memctrl.agent.model import SUMMARY, build_agent, parameter_count
 from memctrl.agent.teacher import Actor
 from memctrl.agent.tokenizer import build_tokenizer
 from memctrl.backbones.decoding import decode_plan
@@ -43,7 +43,6 @@ from memctrl.progress import StageProgress
 from memctrl.rundir import flatten
 
 AGENT_DIR, WORK_DIR = "agent", "pretrain"
-SUMMARY = "pretrain.json"  # what a finished pretraining run writes last into the agent directory
 STAGE = "pretrain"
 
 
@@ -225,7 +224,8 @@ def _validate(model, processor, cfg: Any, work: Path, step: int, seed: int) -> d
     """Val success with complete memory at h = 8, through ``HFBackbone`` loading a saved copy of the agent."""
     if not cfg.val_episodes:
         return {}
-    # Imported here: ``python -m memctrl.agent.play`` imports this package, and must not find play imported.
+    # Imported here: ``python -m memctrl.agent.play`` imports this package (its __init__ imports this module), and
+    # must not find play already imported.
     from memctrl.agent.play import success_rates
 
     backbone = _snapshot(model, processor, cfg, work / "val_agent")
