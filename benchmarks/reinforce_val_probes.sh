@@ -3,7 +3,8 @@
 # the online stage on a copy of a finished default run (its expert and offline stages, so every variant
 # fine-tunes the same μ_hindsight), then scores head_rl and its random control on the val split.
 #   benchmarks/reinforce_val_probes.sh RUN OUT     # RUN: a finished `python -m memctrl.train` directory
-# Prints one line per variant: its overrides, head_rl's val success and keep rate (%).
+# Prints one line per variant: its overrides, head_rl's val success and keep rate (%). (Another seed is not a
+# variant here: the seed is every stage's setting; docs/results.md's three-seed section covers it.)
 set -euo pipefail
 run=${1:?usage: reinforce_val_probes.sh RUN OUT}
 out=${2:?usage: reinforce_val_probes.sh RUN OUT}
@@ -12,7 +13,6 @@ py=${PYTHON:-python}
 loo="online.baseline=loo online.group_size=4 env.num_envs=20"
 variants=(
   ""
-  "seed=1"
   "online.gamma=0.99"
   "online.baseline=value"
   "$loo"
