@@ -46,8 +46,10 @@ def test_sigkill_in_every_stage_then_resume_completes_and_loses_nothing(tmp_path
         proc = subprocess.Popen(_command(out), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         deadline = time.monotonic() + 240
         while _running(out) != stage and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(rng.uniform(0.1, 1.5))
+            time.sleep(0.01)
+        # A stage of this run lasts about 0.7 s on a fast 2-core machine (eval 1.8 s): kill well inside it, after
+        # its first checkpoint (every few episodes or steps), on slower machines too.
+        time.sleep(rng.uniform(0.05, 0.4))
         if proc.poll() is None:
             killed_in.append(_running(out))
             os.kill(proc.pid, signal.SIGKILL)
