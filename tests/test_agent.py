@@ -231,6 +231,17 @@ def test_other_settings_stop_a_reuse_or_a_resume_naming_each_changed_key(toy_run
     assert not (tmp_path / AGENT_DIR).exists()
 
 
+def test_the_command_line_states_other_settings_in_one_line_and_exits_2(toy_run):
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "memctrl.pretrain_agent", "pretrain=toy", "pretrain.val_episodes=0",
+               f"pretrain.steps={TOY_STEPS * 2}", f"output_dir={toy_run}"]  # fmt: skip
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120, cwd=CONFIGS.parent)
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "steps: 12 -> 24" in done.stderr and "Traceback" not in done.stderr
+
+
 # --- the agent through HFBackbone ----------------------------------------------------------------------------------
 
 
