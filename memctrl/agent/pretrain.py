@@ -40,7 +40,7 @@ from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoi
 from memctrl.envs.memory_env import EMPTY_PLAN
 from memctrl.errors import ConfigError
 from memctrl.progress import StageProgress
-from memctrl.rundir import flatten
+from memctrl.rundir import differences, flatten
 
 AGENT_DIR, WORK_DIR = "agent", "pretrain"
 STAGE = "pretrain"
@@ -260,15 +260,10 @@ def _check_settings(recorded: str | None, settings: dict[str, Any], where: Path,
             f"[pretrain] {where} records no settings (written before they were recorded); {verb} with these"
         )
         return
-    old = json.loads(recorded)
-    changed = [
-        f"{k}: {old.get(k, '<unset>')!r} -> {settings.get(k, '<unset>')!r}"
-        for k in sorted(old.keys() | settings.keys())
-        if old.get(k) != settings.get(k)
-    ]
+    changed = differences(json.loads(recorded), settings)
     if changed:
         raise ConfigError(
-            f"{where} was made with other settings than this run's ({'; '.join(changed)}); nothing was changed. "
+            f"{where} was made with other settings than this run's ({changed}); nothing was changed. "
             f"Rerun with the recorded settings to resume or reuse it, or give another output_dir"
         )
 
