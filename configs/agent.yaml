@@ -31,6 +31,8 @@ env:
 # subset) would take hours on a CPU with this agent: many of its episodes run to the invalid-action limit.
 expert:
   episodes_per_subset: 40             # expert episodes per subset
+offline:
+  steps: 600                          # Adam steps per head (the planner default's 2,400 go with its 400 episodes)
 online:
   iterations: 10                      # REINFORCE batches
   episodes_per_batch: 32              # episodes per batch

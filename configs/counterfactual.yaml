@@ -7,6 +7,10 @@ defaults:
   - _self_
 
 output_dir: outputs/counterfactual
+expert:
+  episodes_per_subset: 120            # the expert buffer this recipe was chosen and measured with
+offline:                              # (docs/counterfactual.md), not the default's larger one
+  steps: 600
 counterfactual:                       # chosen on the val split (docs/counterfactual.md)
   episodes_per_subset: 200            # branched train episodes per subset
   weighting: priority                 # draws ∝ |Δ| (PrioritizedSampler), plain BCE: the val choice (cf_selection.py)

@@ -28,7 +28,7 @@ reward:
                                       # literal +1 per valid step, which pays an episode for lasting longer)
 
 offline:
-  steps: 600                          # Adam steps
+  steps: 2400                         # Adam steps per head (chosen on val with 400 expert episodes per subset)
   batch_size: 256                     # samples per step, class-balanced
   lr: 1.0e-3                          # the paper's learning rate
   hidden_dim: 256                     # μ's hidden width

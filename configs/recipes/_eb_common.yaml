@@ -10,6 +10,10 @@ expert:
   max_requests: 3000                  # requests per run, retries included
   episodes_per_subset: 50             # train-split episodes rolled out per subset, as many as a subset holds
 
+offline:
+  steps: 600                          # Adam steps per head: the default's 2,400 were chosen for 400 BabyAI-EB
+                                      # episodes per subset; 50 episodes are an eighth of that (not measured)
+
 online:
   iterations: 40                      # collector batches
   episodes_per_batch: 32              # complete episodes per batch
