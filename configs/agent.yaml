@@ -21,7 +21,7 @@ backbone:
   pooling: mean                       # μ reads the mean over the span: held out, the last token's state barely
                                       # carries the labels on this agent (benchmarks/head_probe.py, docs/agent.md)
   prefix_cache: false                 # the lean prompt's constant lead is ~9 of ~180 tokens a row: reuse ran
-                                      # 0.83x as fast on this agent (2026-12-20, docs/performance.md)
+                                      # 0.99x as fast on this agent (2026-12-24, docs/performance.md)
 
 env:
   resolution: ${backbone.image_size}  # px: render the views at the size the agent was trained on
