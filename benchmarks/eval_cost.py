@@ -23,6 +23,8 @@ every variant is capped at the same ``--max-new-tokens`` (EmbodiedBench's answer
 
     python benchmarks/eval_cost.py              # tiny random Qwen2.5-VL on the CPU (12 min on 2 shared cores)
     python benchmarks/eval_cost.py --steps 10   # a shorter look (about a third of the time)
+    python benchmarks/eval_cost.py --steps 10 --profile   # + where (b)'s steady steps spend their time (the
+                                                          # profiler slows (b): its speedup is not the benchmark's)
     python benchmarks/eval_cost.py --device cuda --hidden-size 1536 --layers 12 --heads 12 \\
         --vision-hidden-size 512 --vision-layers 8 --image-side 448 --max-new-tokens 16   # see gpu_check.sh
 
@@ -34,7 +36,9 @@ of the three levers' speedups beside the whole one, the two checks, and last ``e
 from __future__ import annotations
 
 import argparse
+import cProfile
 import math
+import pstats
 import sys
 import tempfile
 import time
@@ -181,6 +185,37 @@ def check_same_answers(runs: list[Run], label: str) -> bool:
     return not mismatches
 
 
+def print_profile(profile: cProfile.Profile, top: int = 8) -> None:
+    """The functions that took the most of the profiled time (their own time, callees excluded), with shares."""
+    stats = pstats.Stats(profile)
+    total = sum(row[2] for row in stats.stats.values())  # tottime summed is the profiled wall of one thread
+    rows = sorted(stats.stats.items(), key=lambda item: item[1][2], reverse=True)[:top]
+    print(f"\nprofile of (b)'s steps from step 2 on ({total:.2f} s of calls), own time per function:")
+    for (path, line, name), (_, calls, own, _, _) in rows:
+        print(f"  {100 * own / total:5.1f}%  {own:8.3f} s  {calls:7d} calls  {name} ({Path(path).name}:{line})")
+
+
+def attention_kernel_rates(heads: int, head_dim: int, keys: int, queries: int, repeats: int = 3) -> None:
+    """SDPA on the CPU: ``queries`` new tokens against ``keys`` cached ones, against one causal prefill of
+    ``keys + queries`` tokens; prints both times and the ratio of query-key pairs to the ratio of times."""
+    import torch.nn.functional as F
+
+    def best(q_len: int, k_len: int, causal: bool) -> float:
+        q, k = torch.randn(1, heads, q_len, head_dim), torch.randn(1, heads, k_len, head_dim)
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            F.scaled_dot_product_attention(q, k, k, is_causal=causal)
+            times.append(time.perf_counter() - start)
+        return min(times)
+
+    short, long = best(queries, keys + queries, False), best(keys + queries, keys + queries, True)
+    pairs = (keys + queries) ** 2 / 2 / (queries * (keys + queries))
+    print(f"attention kernel: {queries} queries x {keys + queries} keys {1000 * short:.2f} ms, causal prefill of "
+          f"{keys + queries} tokens {1000 * long:.2f} ms: {long / short:.1f}x the time for {pairs:.1f}x the "
+          f"query-key pairs (short query blocks at {long / short / pairs:.0%} of the long-sequence rate)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -210,6 +245,9 @@ def main() -> None:
     parser.add_argument("--image-side", type=int, default=56, help="px (a multiple of 28)")
     # Tiny ops gain little from more threads, and on a shared CPU OpenMP's spinning barriers stall for seconds.
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--profile", action="store_true",
+                        help="also cProfile (b)'s steps from step 2 on and time the attention kernel's two shapes "
+                             "(the profiler slows (b): take the speedups from a run without it)")  # fmt: skip
     args = parser.parse_args()
     if args.episodes % args.batch:
         parser.error(f"--episodes ({args.episodes}) must be a multiple of --batch ({args.batch})")
@@ -256,11 +294,17 @@ def main() -> None:
               f"{args.keep_every}, {2 * args.keep_every}, ... (at most {kept} of {args.steps}) at h = "
               f"{args.horizon}")  # fmt: skip
 
+        profile = cProfile.Profile() if args.profile else None
         for step in range(episodes.length):
             keep = step % args.keep_every == 0
             turn = step % len(runs)
             for run in runs[turn:] + runs[:turn]:
+                profiled = profile is not None and run.variant == MEMCTRL and step >= 2
+                if profiled:
+                    profile.enable()
                 play_step(run, step, episodes, args.batch, keep)
+                if profiled:
+                    profile.disable()
 
     n = args.episodes
     seconds = {r.variant: r.seconds / n for r in runs}
@@ -287,6 +331,13 @@ def main() -> None:
     same &= check_same_answers([r for r in runs if r.variant.gated], f"gate at h = {args.horizon}")
     if not same:
         raise SystemExit("batching or prefix reuse changed the agent's answers")
+    if profile is not None:
+        print_profile(profile)
+        config = runs[0].backbone.model.config
+        text = getattr(config, "text_config", config)
+        lead = round(prefilled[EB] / max(1, steps / n))  # tokens a prompt of (a) prefills, on average
+        attention_kernel_rates(text.num_attention_heads, text.hidden_size // text.num_attention_heads,
+                               keys=lead, queries=max(1, lead // 27))  # fmt: skip
     print(f"eval_speedup_vs_eb: {whole:.2f}")
 
 
