@@ -242,6 +242,26 @@ def test_the_command_line_states_other_settings_in_one_line_and_exits_2(toy_run)
     assert "steps: 12 -> 24" in done.stderr and "Traceback" not in done.stderr
 
 
+def test_play_needs_the_agents_options_and_takes_them_from_a_finished_agent_for_a_snapshot(toy_run, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    snapshot = tmp_path / "snapshot"  # as <output_dir>/pretrain/val_agent: the weights without pretrain.json
+    shutil.copytree(toy_run / AGENT_DIR, snapshot)
+    (snapshot / "pretrain.json").unlink()
+    command = [sys.executable, "-m", "memctrl.agent.play", "--agent", str(snapshot), "--episodes", "1",
+               "--gates", "none", "--horizon", "2"]  # fmt: skip
+    refused = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "pretrain.json does not exist" in refused.stderr and "--options-from" in refused.stderr
+    played = subprocess.run(command + ["--options-from", str(toy_run / AGENT_DIR)], capture_output=True,
+                            text=True, timeout=300)  # fmt: skip
+    assert played.returncode == 0, played.stderr[-2000:]
+    record = json.loads(played.stdout.strip().splitlines()[-1])
+    assert record["gate"] == "none" and record["prompt"] == toy_config().prompt and 0.0 <= record["mean"] <= 1.0
+
+
 # --- the agent through HFBackbone ----------------------------------------------------------------------------------
 
 

@@ -8,6 +8,7 @@ the memory rule, ``update_memory``) with the gate fixed at keep-everything (``co
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -134,6 +135,12 @@ def main() -> None:
         default=None,
         help="override the trained setting (default: the agent's pretrain.json)",
     )
+    parser.add_argument(
+        "--options-from",
+        default=None,
+        help="a finished agent whose pretrain.json gives the play options (default: --agent's own); for a "
+        "mid-training snapshot (<output_dir>/pretrain/val_agent), which has none",
+    )
     parser.add_argument("--embedding-span", choices=("observation", "context"), default="observation")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument(
@@ -143,8 +150,13 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    with open(f"{args.agent}/{SUMMARY}") as f:
-        options = json.load(f)["backbone"]
+    summary = Path(args.options_from or args.agent) / SUMMARY
+    if not summary.is_file():
+        parser.exit(2, f"error: {summary} does not exist: it records the options the agent plays with (prompt, "
+                       f"image size, answer length). Pass a finished agent (<output_dir>/agent, "
+                       f"memctrl/agent/shipped), or for a snapshot without it --options-from a finished agent "
+                       f"of the same recipe\n")  # fmt: skip
+    options = json.loads(summary.read_text())["backbone"]
     if args.describe_observation is not None:
         options["describe_observation"] = args.describe_observation == "true"
     backbone = HFBackbone(args.agent, **options, embedding_span=args.embedding_span)
