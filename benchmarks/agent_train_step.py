@@ -6,6 +6,10 @@ forward + backward + AdamW per batch, one torch thread, after two warm-up batche
 
     python benchmarks/agent_train_step.py --processor D/agent [--batches 12] [pretrain.model.layers=4 ...]
 
+It also times making the demonstrations (``data.draw_chunk``: the teacher playing episodes) and encoding them
+(``data.encode``: prompts, chat template, images) per step, against the step itself: the most a demonstration
+worker process on another core could take off a step.
+
 Headline (last line): ``causal_kernel_speedup: VALUE``, ms per step with the mask over ms without it.
 """
 
@@ -52,8 +56,14 @@ def main() -> None:
     processor = AutoProcessor.from_pretrained(args.processor)
     model, _ = build_agent(processor.tokenizer, cfg.model, seed=0)
     model.config._attn_implementation = "sdpa"
-    chunk = data.draw_chunk(cfg, data.train_envs(cfg.image_size), 0, 0)
-    batches = [data.encode(processor, rows, cfg) for rows in chunk[: args.batches]]
+    envs = data.train_envs(cfg.image_size)
+    start = time.perf_counter()
+    chunk = data.draw_chunk(cfg, envs, 0, 0)
+    draw_ms = 1000 * (time.perf_counter() - start) / len(chunk)
+    start = time.perf_counter()
+    batches = [data.encode(processor, rows, cfg) for rows in chunk]
+    encode_ms = 1000 * (time.perf_counter() - start) / len(chunk)
+    batches = batches[: args.batches]
     tokens = sum(b["input_ids"].numel() for b in batches) / len(batches)
     masked = step_ms(model, processor, batches, masked=True, prompt_weight=0.0)
     causal = step_ms(model, processor, batches, masked=False, prompt_weight=0.0)
@@ -61,6 +71,10 @@ def main() -> None:
     print(f"tokens per batch: {tokens:.0f} ({cfg.batch_size} rows)")
     print(f"ms per step: padding mask {masked:.0f}, causal kernel {causal:.0f}, "
           f"causal + prompt loss {with_prompt:.0f}")  # fmt: skip
+    print(f"ms per step to make the demonstrations {draw_ms:.1f} and to encode them {encode_ms:.1f} "
+          f"({cfg.steps_per_chunk} steps a chunk): {(draw_ms + encode_ms) / (draw_ms + encode_ms + with_prompt):.0%} of "
+          f"a step; a demonstration worker would make steps at most "
+          f"{(draw_ms + encode_ms + with_prompt) / with_prompt:.2f}x as fast")  # fmt: skip
     print(f"causal_kernel_speedup: {masked / causal:.2f}")
 
 
