@@ -25,6 +25,9 @@ backbone:
 
 env:
   resolution: ${backbone.image_size}  # px: render the views at the size the agent was trained on
+  num_envs: 8
+reward:
+  success_weight: 1.0
 
 # Sized to run end to end in about 30 min on 2 CPU cores with the shipped agent (docs/agent.md has the measured
 # runs). The default's sizes (120 expert episodes per subset, 30 x 128 REINFORCE episodes, 50 eval episodes per
@@ -34,6 +37,8 @@ expert:
 offline:
   steps: 600                          # Adam steps per head (the planner default's 2,400 go with its 400 episodes)
 online:
+  baseline: mean                      # the agent's recipe as measured (the planner default's loo baseline, 4
+  group_size: 1                       # rollouts and success weight 5 were chosen on the planner, not on it)
   iterations: 10                      # REINFORCE batches
   episodes_per_batch: 32              # episodes per batch
 

@@ -11,6 +11,13 @@ expert:
   episodes_per_subset: 120            # the expert buffer this recipe was chosen and measured with
 offline:                              # (docs/counterfactual.md), not the default's larger one
   steps: 600
+online:                               # and its REINFORCE settings (the default's before 2026-12-24)
+  baseline: mean
+  group_size: 1
+env:
+  num_envs: 8
+reward:                               # the return Δ counts: R = r + 1[a valid] - 1
+  success_weight: 1.0
 counterfactual:                       # chosen on the val split (docs/counterfactual.md)
   episodes_per_subset: 200            # branched train episodes per subset
   weighting: priority                 # draws ∝ |Δ| (PrioritizedSampler), plain BCE: the val choice (cf_selection.py)

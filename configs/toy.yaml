@@ -7,6 +7,8 @@ output_dir: outputs/toy
 progress: false
 env:
   num_envs: 4
+reward:
+  success_weight: 1.0
 expert:
   episodes_per_subset: 6
 offline:
@@ -14,6 +16,8 @@ offline:
   batch_size: 64
   hidden_dim: 32
 online:
+  baseline: mean                      # the default's loo baseline needs 4 rollouts x 5 subsets = 20 envs
+  group_size: 1
   iterations: 2
   episodes_per_batch: 4
 eval:
