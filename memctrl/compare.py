@@ -13,6 +13,15 @@ training seed moves a head (the RL stage in particular). This prints, as markdow
 
 Runs must agree on everything that shapes the table but the seed (the split, the subsets, the episode count, the
 gates' settings, the training recipe); the check names any key that differs.
+
+Two more comparisons, pooled the same way:
+
+    python -m memctrl.compare runs/seed0 runs/seed1 runs/seed2 --pair head_rl:head_hindsight   # two methods
+    python -m memctrl.compare runs/b0 runs/b1 runs/b2 --against runs/a0 runs/a1 runs/a2          # two recipes
+
+``--pair A:B`` adds A's success minus B's in the same runs. ``--against`` pairs run i with ``--against``'s run i
+(each pair one seed, the same episodes; the recipes may differ) and adds, per method both evaluated, this
+recipe's success minus the other's.
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ from typing import Any
 
 from memctrl.checkpoint import atomic_write_text
 from memctrl.methods import METHODS
-from memctrl.metrics import paired_comparisons
+from memctrl.metrics import paired_comparisons, pooled_paired_difference
 from memctrl.report import paired_table
 from memctrl.rundir import flatten, is_under
 
@@ -93,6 +102,45 @@ def compare_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return {"methods": table, "paired": paired_comparisons(*(run["methods"] for run in runs))}
 
 
+def method_pairs(runs: list[dict[str, Any]], pairs: list[tuple[str, str]]) -> dict[str, dict]:
+    """``{"A - B": pooled difference}`` for each ``(A, B)``: method A's success minus method B's in the same runs."""
+    out = {}
+    for a, b in pairs:
+        missing = sorted({m for m in (a, b) for run in runs if "outcomes" not in run["methods"].get(m, {})})
+        if missing:
+            raise ValueError(f"--pair {a}:{b}: {', '.join(missing)} has no per-episode outcomes in every run; "
+                             f"methods there: {sorted(runs[0]['methods'])}")  # fmt: skip
+        out[f"{a} − {b}"] = pooled_paired_difference(
+            [(run["methods"][a]["outcomes"], run["methods"][b]["outcomes"]) for run in runs]
+        )
+    return out
+
+
+def recipe_pairs(runs: list[dict[str, Any]], others: list[dict[str, Any]]) -> dict[str, dict]:
+    """Per method both recipes evaluated: this recipe's success minus the other's, run i paired with run i."""
+    if len(runs) != len(others):
+        raise ValueError(f"--against needs as many runs as it is compared with: {len(others)} against {len(runs)}")
+    for i, (run, other) in enumerate(zip(runs, others, strict=True)):
+        seeds = (run.get("config", {}).get("seed"), other.get("config", {}).get("seed"))
+        if seeds[0] != seeds[1]:
+            raise ValueError(f"run {i} has seed {seeds[0]} but its --against run seed {seeds[1]}: pair runs of one "
+                             f"seed, in the same order")  # fmt: skip
+    methods = [m for m in runs[0]["methods"] if all("outcomes" in r["methods"].get(m, {}) for r in runs + others)]
+    return {m: pooled_paired_difference([(r["methods"][m]["outcomes"], o["methods"][m]["outcomes"])
+                                         for r, o in zip(runs, others, strict=True)]) for m in methods}  # fmt: skip
+
+
+def differences_markdown(title: str, differences: dict[str, dict]) -> str:
+    lines = ["", title, "", "| Difference | Points (95% CI) |", "|---|---|"]
+    lines += [f"| {name} | {_signed(d)} |" for name, d in differences.items()]
+    return "\n".join(lines)
+
+
+def _signed(d: dict) -> str:
+    lo, hi = d["ci95"]
+    return f"{100 * d['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+
+
 def comparison_markdown(comparison: dict[str, Any], names: list[str]) -> str:
     """The two tables of ``compare_runs`` as markdown; ``names`` label the runs' columns."""
     lines = ["| Method | " + " | ".join(names) + " | Mean | Kept % (mean) |", "|" + "---|" * (len(names) + 3)]
@@ -110,11 +158,31 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories (or their results.json)")
     parser.add_argument("--out", type=Path, default=None, help="also write the markdown here")
+    parser.add_argument("--pair", action="append", default=[], metavar="A:B",
+                        help="also method A's success minus method B's in the same runs (repeatable)")  # fmt: skip
+    parser.add_argument("--against", nargs="+", type=Path, default=None, metavar="RUN",
+                        help="runs of another recipe, one per run above and in the same seed order")  # fmt: skip
     args = parser.parse_args(argv)
-    comparison = compare_runs(load_runs(args.runs))
+    pairs = []
+    for pair in args.pair:
+        a, sep, b = pair.partition(":")
+        if not sep or a not in METHODS or b not in METHODS:
+            parser.error(f"--pair {pair!r}: expected A:B with two methods of {list(METHODS)}")
+        pairs.append((a, b))
+    runs = load_runs(args.runs)
+    comparison = compare_runs(runs)
     text = comparison_markdown(
         comparison, [path.name if path.is_dir() else path.parent.name for path in args.runs]
     )
+    if pairs:
+        text += "\n" + differences_markdown("Method against method, per episode averaged over the runs:",
+                                            method_pairs(runs, pairs))  # fmt: skip
+    if args.against:
+        others = load_runs(args.against)
+        text += "\n" + differences_markdown(
+            f"This recipe minus the --against runs' ({', '.join(str(p) for p in args.against)}), per method:",
+            recipe_pairs(runs, others),
+        )
     print(text)
     if args.out is not None:
         atomic_write_text(args.out, text + "\n")

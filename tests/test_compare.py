@@ -103,3 +103,24 @@ def test_a_run_with_an_unknown_method_stops_with_its_name_and_the_valid_ones(tmp
     with pytest.raises(ValueError, match=r"old0/results.json has results for unknown methods \['head_offline'\]; "
                                          r"valid methods: \['none', 'complete'"):  # fmt: skip
         load_runs(paths)
+
+
+def test_pair_compares_two_methods_and_against_two_recipes_pooled_per_episode(tmp_path, capsys):
+    a = _run(tmp_path, "a0", 0, head=[1, 1, 0, 0], rival=[0, 0, 0, 0])
+    b = _run(tmp_path, "a1", 1, head=[1, 0, 0, 0], rival=[0, 0, 0, 1])
+    # Another recipe (a different lr) with the same seeds: its head wins one episode less in each run.
+    c = _run(tmp_path, "b0", 0, head=[1, 0, 0, 0], rival=[0, 0, 0, 0], online={"lr": 0.1})
+    d = _run(tmp_path, "b1", 1, head=[0, 0, 0, 0], rival=[0, 0, 0, 1], online={"lr": 0.1})
+    main([a, b, "--pair", "head_rl:complete", "--against", c, d])
+    printed = capsys.readouterr().out
+    assert "| head_rl − complete | +25.0 [" in printed  # the paired table's head_rl - complete, pooled the same way
+    assert "| head_rl | +25.0 [" in printed  # per episode over the runs: [0.5, 0.5, 0, 0], mean 0.25
+    assert "| complete | +0.0 [+0.0, +0.0] |" in printed
+    with pytest.raises(SystemExit):  # an unknown method is a usage error naming the valid ones
+        main([a, b, "--pair", "head_rl:nothing"])
+    assert "expected A:B with two methods" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="run 0 has seed 0 but its --against run seed 1"):
+        main([a, b, "--against", d, c])
+    e = _run(tmp_path, "b2", 2, head=[0, 0, 0, 0], rival=[0, 0, 0, 1], online={"lr": 0.1})
+    with pytest.raises(ValueError, match="as many runs"):
+        main([a, b, "--against", c, d, e])
