@@ -14,7 +14,7 @@ the ``description`` strings, step-and-maybe-reset, and the collector's assembly 
 
 The pipeline is measured as online training runs it: without the ``description`` text unless
 ``collector.text_observation`` is set (one more line measures the other setting, to show what the text costs).
-Measured at the default config's ``env.num_envs`` (8 sub-episodes over the five subsets, what training runs)
+Measured at the default config's ``env.num_envs`` (20 sub-episodes over the five subsets, what training runs)
 and at 1 sub-episode (the worst case: torchrl's per-step cost is paid for one skill step), with the
 ``complete`` gate (contexts match exactly) and with μ (a ``MemoryHead`` actor, sampled; the bare loop samples
 the same head with the same torch seed, so its decisions match too). Each repeat runs bare and pipeline back
