@@ -8,6 +8,7 @@ defaults:
   - backbone: planner
   - env: babyai_eb
   - expert: oracle
+  - rl: ${env}                        # REINFORCE's baseline and success weight per env (configs/rl/)
   - _self_
 
 seed: 0
@@ -22,8 +23,7 @@ memory:
   horizon: 8                          # entries handed to the agent (the paper's token horizon h); null = unlimited
 
 reward:
-  success_weight: 5.0                 # weight of r (task success) in R = r + 1[a valid]; 5 with the loo baseline
-                                      # is the val choice over 3 seeds (1 is the paper's; docs/results.md)
+                                      # success_weight (the weight of r in R = r + 1[a valid]): configs/rl/
   valid_weight: 1.0                   # weight of 1[a valid]
   valid_offset: 1.0                   # dense term is 1[a valid] - offset: 0 valid, -1 invalid (0 = the paper's
                                       # literal +1 per valid step, which pays an episode for lasting longer)
@@ -39,9 +39,7 @@ online:
   episodes_per_batch: 128             # complete episodes per batch
   lr: 1.0e-4                          # fine-tuning μ_hindsight: at 1e-3 REINFORCE degrades it (docs/results.md)
   gamma: 0.95                         # discount of the Monte-Carlo return
-  baseline: loo                       # mean (batch mean) | value (a critic V(e) fitted to the returns) | none
-                                      # | loo (leave-one-out over the group_size rollouts of each episode)
-  group_size: 4                       # rollouts per training episode (loo needs >= 2; divides env.num_envs)
+                                      # baseline and group_size: configs/rl/ (by env)
   normalize_advantage: true
   entropy_coeff: 0.01
   grad_clip: 1.0                      # max grad norm
