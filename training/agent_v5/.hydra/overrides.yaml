@@ -1,6 +1,0 @@
-- pretrain=reason
-- output_dir=runs/agent_v5
-- seed=4
-- pretrain.lr=1.0e-3
-- pretrain.time_limit_min=270
-- progress=false
