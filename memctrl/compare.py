@@ -34,8 +34,11 @@ from typing import Any
 from memctrl.checkpoint import atomic_write_text
 from memctrl.methods import METHODS
 from memctrl.metrics import paired_comparisons, pooled_paired_difference
-from memctrl.report import paired_table
+from memctrl.report import paired_table, signed_difference
 from memctrl.rundir import flatten, is_under
+
+# Config keys that fix which episodes a run played: two recipes compared with --against must agree on them.
+EPISODE_KEYS = ("seed", "subsets", "eval.split", "eval.episodes", "env.kind", "env.seed")
 
 # Config keys that may differ between runs being pooled: the seed itself, where the run wrote, how it ran, and
 # the horizon sweep (extra columns and the methods in them, not the main table).
@@ -121,10 +124,14 @@ def recipe_pairs(runs: list[dict[str, Any]], others: list[dict[str, Any]]) -> di
     if len(runs) != len(others):
         raise ValueError(f"--against needs as many runs as it is compared with: {len(others)} against {len(runs)}")
     for i, (run, other) in enumerate(zip(runs, others, strict=True)):
-        seeds = (run.get("config", {}).get("seed"), other.get("config", {}).get("seed"))
-        if seeds[0] != seeds[1]:
-            raise ValueError(f"run {i} has seed {seeds[0]} but its --against run seed {seeds[1]}: pair runs of one "
-                             f"seed, in the same order")  # fmt: skip
+        mine, theirs = flatten(run.get("config", {})), flatten(other.get("config", {}))
+        if mine.get("seed") != theirs.get("seed"):
+            raise ValueError(f"run {i} has seed {mine.get('seed')} but its --against run seed {theirs.get('seed')}: "
+                             f"pair runs of one seed, in the same order")  # fmt: skip
+        if differ := [k for k in EPISODE_KEYS if mine.get(k) != theirs.get(k)]:
+            named = ", ".join(f"{k}: {mine.get(k)!r} vs {theirs.get(k)!r}" for k in differ)
+            raise ValueError(f"run {i} and its --against run played different episodes ({named}): compare runs of "
+                             f"one split, subsets and episode count")  # fmt: skip
     methods = [m for m in runs[0]["methods"] if all("outcomes" in r["methods"].get(m, {}) for r in runs + others)]
     return {m: pooled_paired_difference([(r["methods"][m]["outcomes"], o["methods"][m]["outcomes"])
                                          for r, o in zip(runs, others, strict=True)]) for m in methods}  # fmt: skip
@@ -132,13 +139,8 @@ def recipe_pairs(runs: list[dict[str, Any]], others: list[dict[str, Any]]) -> di
 
 def differences_markdown(title: str, differences: dict[str, dict]) -> str:
     lines = ["", title, "", "| Difference | Points (95% CI) |", "|---|---|"]
-    lines += [f"| {name} | {_signed(d)} |" for name, d in differences.items()]
+    lines += [f"| {name} | {signed_difference(d)} |" for name, d in differences.items()]
     return "\n".join(lines)
-
-
-def _signed(d: dict) -> str:
-    lo, hi = d["ci95"]
-    return f"{100 * d['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
 
 
 def comparison_markdown(comparison: dict[str, Any], names: list[str]) -> str:

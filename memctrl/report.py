@@ -43,12 +43,13 @@ def paired_table(paired: dict[str, dict[str, dict]]) -> str:
     rivals = list(dict.fromkeys(rival for comparisons in paired.values() for rival in comparisons))
     lines = ["| Head | " + " | ".join(f"− {r}" for r in rivals) + " |", "|" + "---|" * (len(rivals) + 1)]
     for head, comparisons in paired.items():
-        cells = [_signed(comparisons[r]) if r in comparisons else "–" for r in rivals]
+        cells = [signed_difference(comparisons[r]) if r in comparisons else "–" for r in rivals]
         lines.append(f"| {head} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def _signed(comparison: dict) -> str:
+def signed_difference(comparison: dict) -> str:
+    """A paired difference as points with its 95% interval: ``+2.8 [+0.1, +5.5]``."""
     lo, hi = comparison["ci95"]
     return f"{100 * comparison['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
 

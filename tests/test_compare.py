@@ -121,6 +121,11 @@ def test_pair_compares_two_methods_and_against_two_recipes_pooled_per_episode(tm
     assert "expected A:B with two methods" in capsys.readouterr().err
     with pytest.raises(ValueError, match="run 0 has seed 0 but its --against run seed 1"):
         main([a, b, "--against", d, c])
+    # Runs that played other episodes (another split) are refused, not compared episode by episode.
+    v0 = _run(tmp_path, "v0", 0, head=[1, 0, 0, 0], rival=[0, 0, 0, 0], eval={"split": "val"})
+    v1 = _run(tmp_path, "v1", 1, head=[0, 0, 0, 0], rival=[0, 0, 0, 1], eval={"split": "val"})
+    with pytest.raises(ValueError, match=r"played different episodes \(eval.split: None vs 'val'\)"):
+        main([a, b, "--against", v0, v1])
     e = _run(tmp_path, "b2", 2, head=[0, 0, 0, 0], rival=[0, 0, 0, 1], online={"lr": 0.1})
     with pytest.raises(ValueError, match="as many runs"):
         main([a, b, "--against", c, d, e])
