@@ -210,7 +210,7 @@ def attention_kernel_rates(heads: int, head_dim: int, keys: int, queries: int, r
         return min(times)
 
     short, long = best(queries, keys + queries, False), best(keys + queries, keys + queries, True)
-    pairs = (keys + queries) ** 2 / 2 / (queries * (keys + queries))
+    pairs = (keys + queries) / (2 * queries)  # causal L^2 / 2 pairs against queries x L
     print(f"attention kernel: {queries} queries x {keys + queries} keys {1000 * short:.2f} ms, causal prefill of "
           f"{keys + queries} tokens {1000 * long:.2f} ms: {long / short:.1f}x the time for {pairs:.1f}x the "
           f"query-key pairs (short query blocks at {long / short / pairs:.0%} of the long-sequence rate)")
