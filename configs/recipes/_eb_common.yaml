@@ -14,12 +14,7 @@ offline:
   steps: 600                          # Adam steps per head: the default's 2,400 were chosen for 400 BabyAI-EB
                                       # episodes per subset; 50 episodes are an eighth of that (not measured)
 
-reward:
-  success_weight: 1.0                 # the paper's R = r + 1[a valid]
-
-online:
-  baseline: mean                      # one simulator: no groups of rollouts
-  group_size: 1
+online:                               # baseline and success weight: configs/rl/<env>.yaml (the paper's reward)
   iterations: 40                      # collector batches
   episodes_per_batch: 32              # complete episodes per batch
   init: scratch                       # from scratch, as in the paper (hindsight labels need BabyAI-EB)
