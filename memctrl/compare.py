@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from memctrl.checkpoint import atomic_write_text
+from memctrl.errors import MemCtrlError
 from memctrl.methods import METHODS
 from memctrl.metrics import paired_comparisons, pooled_paired_difference
 from memctrl.report import paired_table, signed_difference
@@ -46,21 +47,32 @@ FREE_KEYS = {"seed", "output_dir", "stage", "restart_stage", "progress", "torch_
              "viz", "eval.horizons", "eval.sweep_methods", "checkpoint", "hydra"}  # fmt: skip
 
 
+class CompareError(MemCtrlError, ValueError):
+    """Runs that cannot be pooled or compared as asked; the message says why and what would do."""
+
+
+class MissingRunError(MemCtrlError, FileNotFoundError):
+    """A run directory without its ``results.json``."""
+
+
 def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
     """Each run's ``results.json`` (a run directory or the file itself), checked to name only methods of
     ``memctrl.methods.METHODS`` and to differ only in free keys."""
     if len(paths) < 2:
-        raise ValueError(f"compare needs at least 2 runs, got {len(paths)}")
+        raise CompareError(f"compare needs at least 2 runs, got {len(paths)}")
     runs = []
     for path in paths:
         file = path / "results.json" if path.is_dir() else path
         if not file.is_file():
-            raise FileNotFoundError(
+            raise MissingRunError(
                 f"no results.json at {file}: run `python -m memctrl.train output_dir={path}` first"
             )
-        run = json.loads(file.read_text())
+        try:
+            run = json.loads(file.read_text())
+        except json.JSONDecodeError as err:
+            raise CompareError(f"{file} is not valid JSON ({err}): rerun the run that wrote it") from err
         if unknown := sorted(set(run.get("methods", {})) - set(METHODS)):
-            raise ValueError(
+            raise CompareError(
                 f"{file} has results for unknown methods {unknown}; valid methods: {list(METHODS)} (a run made "
                 f"before the method rename names head_paper 'head_offline': rename its keys to compare it)"
             )
@@ -82,7 +94,7 @@ def load_runs(paths: list[Path]) -> list[dict[str, Any]]:
         elif first_agent or agent:  # one run predates the record: its agent's content is unknown
             differ.append("backbone (content recorded by one run only)")
         if differ:
-            raise ValueError(
+            raise CompareError(
                 f"{path} differs from {paths[0]} in more than the seed: {', '.join(differ)} "
                 f"(pool only runs of one recipe; free keys: {', '.join(sorted(FREE_KEYS))})"
             )
@@ -111,7 +123,7 @@ def method_pairs(runs: list[dict[str, Any]], pairs: list[tuple[str, str]]) -> di
     for a, b in pairs:
         missing = sorted({m for m in (a, b) for run in runs if "outcomes" not in run["methods"].get(m, {})})
         if missing:
-            raise ValueError(f"--pair {a}:{b}: {', '.join(missing)} has no per-episode outcomes in every run; "
+            raise CompareError(f"--pair {a}:{b}: {', '.join(missing)} has no per-episode outcomes in every run; "
                              f"methods there: {sorted(runs[0]['methods'])}")  # fmt: skip
         out[f"{a} − {b}"] = pooled_paired_difference(
             [(run["methods"][a]["outcomes"], run["methods"][b]["outcomes"]) for run in runs]
@@ -122,15 +134,15 @@ def method_pairs(runs: list[dict[str, Any]], pairs: list[tuple[str, str]]) -> di
 def recipe_pairs(runs: list[dict[str, Any]], others: list[dict[str, Any]]) -> dict[str, dict]:
     """Per method both recipes evaluated: this recipe's success minus the other's, run i paired with run i."""
     if len(runs) != len(others):
-        raise ValueError(f"--against needs as many runs as it is compared with: {len(others)} against {len(runs)}")
+        raise CompareError(f"--against needs as many runs as it is compared with: {len(others)} against {len(runs)}")
     for i, (run, other) in enumerate(zip(runs, others, strict=True)):
         mine, theirs = flatten(run.get("config", {})), flatten(other.get("config", {}))
         if mine.get("seed") != theirs.get("seed"):
-            raise ValueError(f"run {i} has seed {mine.get('seed')} but its --against run seed {theirs.get('seed')}: "
+            raise CompareError(f"run {i} has seed {mine.get('seed')} but its --against run seed {theirs.get('seed')}: "
                              f"pair runs of one seed, in the same order")  # fmt: skip
         if differ := [k for k in EPISODE_KEYS if mine.get(k) != theirs.get(k)]:
             named = ", ".join(f"{k}: {mine.get(k)!r} vs {theirs.get(k)!r}" for k in differ)
-            raise ValueError(f"run {i} and its --against run played different episodes ({named}): compare runs of "
+            raise CompareError(f"run {i} and its --against run played different episodes ({named}): compare runs of "
                              f"one split, subsets and episode count")  # fmt: skip
     methods = [m for m in runs[0]["methods"] if all("outcomes" in r["methods"].get(m, {}) for r in runs + others)]
     return {m: pooled_paired_difference([(r["methods"][m]["outcomes"], o["methods"][m]["outcomes"])
@@ -165,6 +177,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--against", nargs="+", type=Path, default=None, metavar="RUN",
                         help="runs of another recipe, one per run above and in the same seed order")  # fmt: skip
     args = parser.parse_args(argv)
+    try:
+        text = _report(args, parser)
+    except MemCtrlError as err:  # runs that cannot be compared as asked: one line, exit 2, no traceback
+        parser.exit(2, f"error: {err}\n")
+    print(text)
+    if args.out is not None:
+        atomic_write_text(args.out, text + "\n")
+
+
+def _report(args: argparse.Namespace, parser: argparse.ArgumentParser) -> str:
     pairs = []
     for pair in args.pair:
         a, sep, b = pair.partition(":")
@@ -185,9 +207,7 @@ def main(argv: list[str] | None = None) -> None:
             f"This recipe minus the --against runs' ({', '.join(str(p) for p in args.against)}), per method:",
             recipe_pairs(runs, others),
         )
-    print(text)
-    if args.out is not None:
-        atomic_write_text(args.out, text + "\n")
+    return text
 
 
 def _free(key: str) -> bool:

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -119,13 +120,29 @@ def test_pair_compares_two_methods_and_against_two_recipes_pooled_per_episode(tm
     with pytest.raises(SystemExit):  # an unknown method is a usage error naming the valid ones
         main([a, b, "--pair", "head_rl:nothing"])
     assert "expected A:B with two methods" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="run 0 has seed 0 but its --against run seed 1"):
-        main([a, b, "--against", d, c])
+    # Runs that cannot be compared as asked: one line on stderr naming why, exit 2, no traceback.
+    _refused(capsys, [a, b, "--against", d, c], "run 0 has seed 0 but its --against run seed 1")
     # Runs that played other episodes (another split) are refused, not compared episode by episode.
     v0 = _run(tmp_path, "v0", 0, head=[1, 0, 0, 0], rival=[0, 0, 0, 0], eval={"split": "val"})
     v1 = _run(tmp_path, "v1", 1, head=[0, 0, 0, 0], rival=[0, 0, 0, 1], eval={"split": "val"})
-    with pytest.raises(ValueError, match=r"played different episodes \(eval.split: None vs 'val'\)"):
-        main([a, b, "--against", v0, v1])
+    _refused(capsys, [a, b, "--against", v0, v1], r"played different episodes \(eval.split: None vs 'val'\)")
     e = _run(tmp_path, "b2", 2, head=[0, 0, 0, 0], rival=[0, 0, 0, 1], online={"lr": 0.1})
-    with pytest.raises(ValueError, match="as many runs"):
-        main([a, b, "--against", c, d, e])
+    _refused(capsys, [a, b, "--against", c, d, e], "as many runs")
+
+
+def _refused(capsys, argv: list[str], reason: str) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2
+    assert re.fullmatch(rf"error: .*{reason}.*\n", err), err  # one line: no traceback
+
+
+def test_the_command_names_a_missing_or_unreadable_run_in_one_line(tmp_path, capsys):
+    a = _run(tmp_path, "a", 0, head=[1, 0], rival=[0, 0])
+    _refused(capsys, [a, str(tmp_path / "missing")], "no results.json at .*missing: run `python -m memctrl.train")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "results.json").write_text('{"methods": {')  # a file cut short
+    _refused(capsys, [a, str(broken)], "broken/results.json is not valid JSON")
+    _refused(capsys, [a], "compare needs at least 2 runs, got 1")
