@@ -262,6 +262,32 @@ def test_play_needs_the_agents_options_and_takes_them_from_a_finished_agent_for_
     assert record["gate"] == "none" and record["prompt"] == toy_config().prompt and 0.0 <= record["mean"] <= 1.0
 
 
+def test_play_records_each_episode_and_pairs_two_agents_on_the_same_episodes(toy_run, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "memctrl.agent.play", "--agent", str(toy_run / AGENT_DIR), "--episodes", "2",
+               "--gates", "complete", "--horizon", "2"]  # fmt: skip
+    first = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    saved = tmp_path / "first.jsonl"
+    saved.write_text(first.stdout)
+    record = json.loads(first.stdout.strip().splitlines()[-1])
+    assert {s: len(v) for s, v in record["outcomes"].items()} == {s: 2 for s in SUBSETS}
+    assert record["mean"] == pytest.approx(sum(map(sum, record["outcomes"].values())) / 10, abs=1e-3)
+    again = subprocess.run(command + ["--against", str(saved)], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr[-2000:]
+    paired = json.loads(again.stdout.strip().splitlines()[-1])
+    assert paired["outcomes"] == record["outcomes"]  # greedy play on fixed episodes: the same agent, the same result
+    assert paired["minus_against"]["diff"] == 0.0 and paired["minus_against"]["episodes"] == 10
+    # A record of other episodes (another horizon) is refused in one line naming what the file holds.
+    other = subprocess.run(command[:-1] + ["4", "--against", str(saved)], capture_output=True, text=True,
+                           timeout=300)  # fmt: skip
+    assert other.returncode == 2 and "Traceback" not in other.stderr
+    assert "no record of split 'val', gate 'complete', horizon 4" in other.stderr and "2)]" in other.stderr
+
+
 # --- the agent through HFBackbone ----------------------------------------------------------------------------------
 
 

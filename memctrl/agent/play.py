@@ -33,7 +33,30 @@ def success_rates(
     resolution: int = 56,
     seed: int = 0,
 ) -> dict[str, float]:
-    """Success rate per subset (and their ``"mean"``) over episodes ``0 .. episodes - 1`` of ``split``.
+    """Success rate per subset (and their ``"mean"``) over episodes ``0 .. episodes - 1`` of ``split``
+    (:func:`episode_outcomes` averaged; the same arguments)."""
+    outcomes = episode_outcomes(
+        backbone, split=split, episodes=episodes, gate=gate, horizon=horizon, subsets=subsets,
+        resolution=resolution, seed=seed,
+    )  # fmt: skip
+    rates = {subset: sum(won) / episodes for subset, won in outcomes.items()}
+    rates["mean"] = sum(rates[s] for s in subsets) / len(subsets)
+    return rates
+
+
+def episode_outcomes(
+    backbone: Any,
+    *,
+    split: str,
+    episodes: int,
+    gate: str = "complete",
+    horizon: int | None = 8,
+    subsets: Sequence[str] = SUBSETS,
+    resolution: int = 56,
+    seed: int = 0,
+) -> dict[str, list[int]]:
+    """Per subset, each of episodes ``0 .. episodes - 1`` of ``split``: 1 if the agent solved it, else 0. Two
+    agents played on the same arguments meet the same episodes, so their outcomes compare episode by episode.
 
     Args:
         backbone: the frozen agent (``HFBackbone`` or any ``Backbone``).
@@ -48,7 +71,7 @@ def success_rates(
     """
     if gate not in GATES:
         raise ValueError(f"gate {gate!r} is not one of {sorted(GATES)}")
-    rates = {}
+    outcomes = {}
     for subset in subsets:
         envs = [BabyAIEBEnv(subset, split=split, seed=seed, resolution=resolution) for _ in range(episodes)]
         env = MemoryControlEnv(envs, backbone, horizon=horizon, episodes="sequential", text_observation=False)
@@ -60,10 +83,9 @@ def success_rates(
             for k in (out["done"].reshape(-1)).nonzero().reshape(-1).tolist():
                 if success[k] is None:
                     success[k] = float(out["task_success"][k])
-        rates[subset] = sum(success) / episodes
+        outcomes[subset] = [int(won) for won in success]
         del td
-    rates["mean"] = sum(rates[s] for s in subsets) / len(subsets)
-    return rates
+    return outcomes
 
 
 def teacher_agreement(
@@ -148,7 +170,16 @@ def main() -> None:
         action="store_true",
         help="also the per-step agreement with the teacher on its own states",
     )
+    parser.add_argument(
+        "--against",
+        type=Path,
+        default=None,
+        metavar="JSONL",
+        help="another agent's output of this command on the same split, episodes and horizon: each gate's record "
+        "adds this agent's success minus that one's, paired per episode, with a 95%% interval",
+    )
     args = parser.parse_args()
+    rivals = _records(args.against, parser) if args.against is not None else None
     torch.set_num_threads(args.threads)
     summary = Path(args.options_from or args.agent) / SUMMARY
     if not summary.is_file():
@@ -162,19 +193,56 @@ def main() -> None:
     backbone = HFBackbone(args.agent, **options, embedding_span=args.embedding_span)
     for gate in args.gates:
         start = time.perf_counter()
-        rates = success_rates(
+        outcomes = episode_outcomes(
             backbone, split=args.split, episodes=args.episodes, gate=gate, horizon=args.horizon or None,
             resolution=options["image_size"],
         )  # fmt: skip
+        rates = {subset: sum(won) / args.episodes for subset, won in outcomes.items()}
+        rates["mean"] = sum(rates.values()) / len(outcomes)
         record = {"split": args.split, "gate": gate, "horizon": args.horizon or None, **options}
         record |= {k: round(v, 3) for k, v in rates.items()} | {"seconds": round(time.perf_counter() - start)}
-        print(json.dumps(record), flush=True)
+        if rivals is not None:
+            record["minus_against"] = _paired_against(rivals, record, outcomes, args, parser)
+        print(json.dumps(record | {"outcomes": outcomes}), flush=True)
     if args.agreement:
         rates = teacher_agreement(
             backbone, split=args.split, episodes=args.episodes, horizon=args.horizon or None,
             resolution=options["image_size"],
         )  # fmt: skip
         print(json.dumps({"split": args.split, "teacher_agreement": _rounded(rates)}))
+
+
+def _records(path: Path, parser: Any) -> list[dict[str, Any]]:
+    """The gate records (lines with ``outcomes``) of an earlier run of this command, saved as JSON lines."""
+    import json
+
+    if not path.is_file():
+        parser.exit(2, f"error: --against {path} does not exist: save this command's output there first\n")
+    try:
+        records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    except json.JSONDecodeError as err:
+        parser.exit(2, f"error: --against {path} is not this command's JSON lines ({err})\n")
+    return [r for r in records if isinstance(r, dict) and "outcomes" in r]
+
+
+def _paired_against(
+    rivals: list[dict[str, Any]], record: dict[str, Any], outcomes: dict[str, list[int]], args: Any, parser: Any
+) -> dict[str, Any]:
+    """This agent's success minus the ``--against`` agent's under the same gate, split and horizon, episode by
+    episode (``memctrl.metrics.pooled_paired_difference`` over one pair)."""
+    from memctrl.metrics import pooled_paired_difference
+    from memctrl.report import signed_difference
+
+    same = [r for r in rivals if all(r.get(k) == record[k] for k in ("split", "gate", "horizon"))]
+    sizes = {s: len(v) for s, v in outcomes.items()}
+    if not same or {s: len(v) for s, v in same[-1]["outcomes"].items()} != sizes:
+        played = sorted({(r.get("split"), r.get("gate"), r.get("horizon"),
+                          len(next(iter(r["outcomes"].values()), []))) for r in rivals})  # fmt: skip
+        parser.exit(2, f"error: --against {args.against} has no record of split {record['split']!r}, gate "
+                       f"{record['gate']!r}, horizon {record['horizon']} over {args.episodes} episodes per subset "
+                       f"{sorted(sizes)}; it has (split, gate, horizon, episodes): {played}\n")  # fmt: skip
+    comparison = pooled_paired_difference([(outcomes, same[-1]["outcomes"])])
+    return {"points": signed_difference(comparison), **comparison}
 
 
 def _rounded(value: Any) -> Any:
