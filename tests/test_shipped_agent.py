@@ -123,8 +123,13 @@ def test_shipping_a_warm_restart_keeps_the_provenance_of_the_agent_it_started_fr
     second = tmp_path / "second"
     pretrain(cfg.pretrain, second, seed=0, progress=False)
     OmegaConf.save(cfg, second / "config.yaml")
-    ship(second, commit="b" * 40, command="second", target=target)  # replaces the agent it started from
+    load = tmp_path / "load.log"  # as the training scripts sample it: time, then /proc/loadavg's fields
+    load.write_text("22:23:11 0.81 0.41 0.16\n22:28:11 3.17 1.87 0.87\n")
+    ship(second, commit="b" * 40, command="second", load_log=load, load_note="a second run shared the machine",
+         target=target)  # replaces the agent it started from  # fmt: skip
     provenance = json.loads((target / PROVENANCE).read_text())
+    assert provenance["load"]["samples"] == 2 and provenance["load"]["mean"] == 1.99
+    assert provenance["load"]["max"] == 3.17 and provenance["load"]["note"].endswith("a second run shared the machine")
     assert set(PROVENANCE_FIELDS) <= set(provenance) and provenance["commit"] == "b" * 40
     assert provenance["parent"]["init_from"] == str(target) and provenance["parent"]["commit"] == "a" * 40
     assert provenance["parent"]["command"] == "first" and provenance["parent"]["parent"] is None

@@ -30,6 +30,7 @@ from memctrl.errors import ConfigError
 
 SHIPPED_DIR = Path(__file__).resolve().parent / "shipped"
 PROVENANCE, TRACE = "PROVENANCE.json", "trace.json"
+LOAD_NOTE = "other work shared the second core"  # the provenance's default account of what else ran
 PROVENANCE_FIELDS = ("commit", "command", "config", "seed", "steps", "wall_time_min", "machine", "load",
                      "learning_curve", "val", "versions", "parent")  # fmt: skip
 TRACE_EPISODES = 1  # val episodes per subset in trace.json
@@ -93,7 +94,7 @@ def _play(backbone: Any, options: dict[str, Any], episodes: int, steps: int, tra
 
 
 def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = None,
-         load_log: Path | None = None, target: Path = SHIPPED_DIR) -> Path:  # fmt: skip
+         load_log: Path | None = None, load_note: str = LOAD_NOTE, target: Path = SHIPPED_DIR) -> Path:  # fmt: skip
     """Copy the finished agent of the pretraining run ``run_dir`` to ``target`` with its provenance and trace."""
     from memctrl.agent.pretrain import AGENT_DIR, WORK_DIR, is_finished
 
@@ -124,7 +125,7 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
         "wall_time_min": round(summary["seconds"] / 60, 1),
         "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
                     "torch_threads": summary.get("torch_threads", 1), "platform": platform.platform()},  # fmt: skip
-        "load": _load(load_log),
+        "load": _load(load_log, load_note),
         "learning_curve": {"answer_loss": curve, "val_success_complete_h8": summary.get("val_history", [])},
         "val": val or [],
         "versions": {name: _version(name) for name in ("torch", "transformers", "tokenizers", "memctrl")},
@@ -149,13 +150,14 @@ def _config(run_dir: Path) -> dict[str, Any]:
     return {}
 
 
-def _load(load_log: Path | None) -> dict[str, Any]:
-    """The 1-minute load average sampled while training (lines ``<time> <loadavg fields>``): min, mean, max."""
+def _load(load_log: Path | None, note: str) -> dict[str, Any]:
+    """The 1-minute load average sampled while training (lines ``<time> <loadavg fields>``): min, mean, max, and
+    ``note``: what else ran."""
     if load_log is None or not Path(load_log).is_file():
         return {}
     values = [float(line.split()[1]) for line in Path(load_log).read_text().splitlines() if line.strip()]
     return {"samples": len(values), "min": min(values), "mean": round(sum(values) / len(values), 2), "max": max(values),
-            "note": "1-minute load average of the whole machine (2 cores); other work shared the second core"}  # fmt: skip
+            "note": f"1-minute load average of the whole machine ({os.cpu_count()} cores); {note}"}  # fmt: skip
 
 
 def _cpu_model() -> str:
@@ -187,11 +189,13 @@ def main() -> None:
     parser.add_argument("--command", required=True, help="the command that trained it")
     parser.add_argument("--val", type=Path, help="JSON lines of memctrl.agent.play on the val split")
     parser.add_argument("--load", type=Path, help="the load log sampled while it trained")
+    parser.add_argument("--load-note", default=LOAD_NOTE, help="what else ran while it trained")
     parser.add_argument("--target", type=Path, default=SHIPPED_DIR)
     args = parser.parse_args()
     torch.set_num_threads(1)
     val = [json.loads(line) for line in args.val.read_text().splitlines() if line.strip()] if args.val else None
-    print(ship(args.run, commit=args.commit, command=args.command, val=val, load_log=args.load, target=args.target))
+    print(ship(args.run, commit=args.commit, command=args.command, val=val, load_log=args.load,
+               load_note=args.load_note, target=args.target))  # fmt: skip
 
 
 if __name__ == "__main__":
