@@ -22,25 +22,15 @@ from memctrl.envs.memory_env import MemoryControlEnv
 GATES = {"complete": 1.0, "none": 0.0}
 
 
-def success_rates(
-    backbone: Any,
-    *,
-    split: str,
-    episodes: int,
-    gate: str = "complete",
-    horizon: int | None = 8,
-    subsets: Sequence[str] = SUBSETS,
-    resolution: int = 56,
-    seed: int = 0,
-) -> dict[str, float]:
-    """Success rate per subset (and their ``"mean"``) over episodes ``0 .. episodes - 1`` of ``split``
-    (:func:`episode_outcomes` averaged; the same arguments)."""
-    outcomes = episode_outcomes(
-        backbone, split=split, episodes=episodes, gate=gate, horizon=horizon, subsets=subsets,
-        resolution=resolution, seed=seed,
-    )  # fmt: skip
-    rates = {subset: sum(won) / episodes for subset, won in outcomes.items()}
-    rates["mean"] = sum(rates[s] for s in subsets) / len(subsets)
+def success_rates(backbone: Any, **play: Any) -> dict[str, float]:
+    """Success rate per subset (and their ``"mean"``): :func:`episode_outcomes` with the same arguments, averaged."""
+    return rates_of(episode_outcomes(backbone, **play))
+
+
+def rates_of(outcomes: dict[str, list[int]]) -> dict[str, float]:
+    """Per subset the share of its episodes solved, and ``"mean"``, the mean over the subsets."""
+    rates = {subset: sum(won) / len(won) for subset, won in outcomes.items()}
+    rates["mean"] = sum(rates.values()) / len(outcomes)
     return rates
 
 
@@ -197,8 +187,7 @@ def main() -> None:
             backbone, split=args.split, episodes=args.episodes, gate=gate, horizon=args.horizon or None,
             resolution=options["image_size"],
         )  # fmt: skip
-        rates = {subset: sum(won) / args.episodes for subset, won in outcomes.items()}
-        rates["mean"] = sum(rates.values()) / len(outcomes)
+        rates = rates_of(outcomes)
         record = {"split": args.split, "gate": gate, "horizon": args.horizon or None, **options}
         record |= {k: round(v, 3) for k, v in rates.items()} | {"seconds": round(time.perf_counter() - start)}
         if rivals is not None:
