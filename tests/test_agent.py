@@ -471,6 +471,31 @@ def test_a_warm_restart_starts_from_the_trained_agents_vocabulary_and_weights(to
     assert json.loads((warm / "pretrain.json").read_text())["init_from"] == str(source)
 
 
+def test_a_warm_restart_can_grow_the_decoder_and_the_grown_agent_plays_exactly_as_the_trained_one(toy_run, tmp_path):
+    """``pretrain.model.layers`` a multiple of the trained agent's: each trained layer is followed by identity layers
+    (zero output projections), so before any update the grown agent answers and embeds as the trained one did."""
+    source = toy_run / AGENT_DIR
+    cfg = toy_config(steps=2, lr=0.0, min_lr=0.0, init_from=str(source))
+    cfg.model.layers = 2 * toy_config().model.layers
+    grown = pretrain(cfg, tmp_path / "grown", seed=1, progress=False)
+    model = AutoModelForImageTextToText.from_pretrained(grown)
+    assert model.config.text_config.num_hidden_layers == 4
+    layers = model.model.language_model.layers
+    assert not layers[1].self_attn.o_proj.weight.any() and not layers[3].mlp.down_proj.weight.any()
+    assert layers[2].self_attn.o_proj.weight.any()  # the trained second layer, moved to index 2
+    env, observation = episode("spatial", 1)
+    names = list(env.language_skill_set)
+    args = ([observation], [env.episode_language_instruction], [[]], [names])
+    kwargs = agent_backbone_kwargs(toy_config())
+    (text, *_), embedding = HFBackbone(str(source), **kwargs).act_and_embed(*args)
+    (grown_text, *_), grown_embedding = HFBackbone(str(grown), **kwargs).act_and_embed(*args)
+    assert grown_text == text
+    torch.testing.assert_close(grown_embedding, embedding, rtol=1e-5, atol=1e-5)
+    cfg.model.layers = 3
+    with pytest.raises(ValueError, match="multiple of 2"):
+        pretrain(cfg, tmp_path / "odd", seed=1, progress=False)
+
+
 # --- the reasoning step (pretrain.reasoning) ---------------------------------------------------------------------
 
 

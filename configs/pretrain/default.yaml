@@ -39,7 +39,9 @@ dagger_share: 0.0                     # DAgger: share of episodes the agent itse
 dagger_start: 0.5                     # fraction of the budget (steps or time) spent before DAgger episodes begin
 vocab_episodes: 100                   # train episodes per subset whose prompts the vocabulary is collected from
 init_from: null                       # a trained agent directory to start from (its vocabulary and weights, a new
-                                      # optimizer and schedule: a warm restart); null = from scratch
+                                      # optimizer and schedule: a warm restart); null = from scratch. model.layers
+                                      # may be r times its layers: each trained layer is then followed by r - 1
+                                      # identity layers (zero output projections; memctrl.agent.model.load_deeper)
 
 model:
   patch_size: 8                       # px per view tile and image patch

@@ -95,5 +95,42 @@ def build_agent(
     return model, processor
 
 
+LAYER = "model.language_model.layers."  # the decoder layers' prefix in a LLaVA's state dict
+
+
+def load_deeper(model: LlavaForConditionalGeneration, trained: dict[str, torch.Tensor]) -> int:
+    """Load a trained agent's weights into ``model``, whose decoder may have r times its layers; returns r.
+
+    Trained decoder layer i becomes layer i·r, and each layer between starts as the identity: its attention output
+    and MLP down projections are zero, so it adds nothing to the residual stream (the rest of it keeps ``model``'s
+    random init, which trains as soon as those projections move). The grown agent therefore computes what the
+    trained one did, token for token (Net2DeeperNet, Chen et al. 2016, in its residual form), and its new layers
+    are capacity the warm restart can use. Everything but the decoder layers must match in shape.
+    """
+    have = model.config.text_config.num_hidden_layers
+    trained_layers = 1 + max(int(k[len(LAYER) :].split(".")[0]) for k in trained if k.startswith(LAYER))
+    if have % trained_layers:
+        raise ValueError(
+            f"cannot grow a {trained_layers}-layer agent to {have} layers: the layers must be a multiple of "
+            f"{trained_layers} (pretrain.model.layers = {trained_layers} · r)"
+        )
+    ratio = have // trained_layers
+    state = model.state_dict()
+    for key, value in trained.items():
+        if key.startswith(LAYER):
+            index, rest = key[len(LAYER) :].split(".", 1)
+            key = f"{LAYER}{int(index) * ratio}.{rest}"
+        if key not in state or state[key].shape != value.shape:
+            shape = None if key not in state else tuple(state[key].shape)
+            raise ValueError(f"the trained agent's {key} {tuple(value.shape)} does not fit this agent's {shape}")
+        state[key] = value
+    for layer in range(have):
+        if layer % ratio:
+            for name in ("self_attn.o_proj.weight", "mlp.down_proj.weight"):
+                state[f"{LAYER}{layer}.{name}"] = torch.zeros_like(state[f"{LAYER}{layer}.{name}"])
+    model.load_state_dict(state)
+    return ratio
+
+
 def parameter_count(model: torch.nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())

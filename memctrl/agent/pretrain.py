@@ -32,7 +32,7 @@ from transformers import AutoProcessor
 from transformers.utils import logging as hf_logging
 
 from memctrl.agent import data
-from memctrl.agent.model import SUMMARY, build_agent, parameter_count
+from memctrl.agent.model import SUMMARY, build_agent, load_deeper, parameter_count
 from memctrl.agent.teacher import Actor
 from memctrl.agent.tokenizer import build_tokenizer
 from memctrl.backbones.decoding import decode_plan
@@ -107,8 +107,9 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         # Another schedule on a trained agent (a warm restart): its weights, a fresh optimizer and schedule.
         from transformers import AutoModelForImageTextToText
 
-        model.load_state_dict(AutoModelForImageTextToText.from_pretrained(start_from).state_dict())
-        print(f"[pretrain] starting from the weights of {start_from}")
+        ratio = load_deeper(model, AutoModelForImageTextToText.from_pretrained(start_from).state_dict())
+        grown = f", each decoder layer followed by {ratio - 1} identity layer(s)" if ratio > 1 else ""
+        print(f"[pretrain] starting from the weights of {start_from}{grown}")
     model.config._attn_implementation = "sdpa"
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay
