@@ -255,11 +255,13 @@ def test_play_needs_the_agents_options_and_takes_them_from_a_finished_agent_for_
     refused = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
     assert "pretrain.json does not exist" in refused.stderr and "--options-from" in refused.stderr
-    played = subprocess.run(command + ["--options-from", str(toy_run / AGENT_DIR)], capture_output=True,
+    played = subprocess.run(command + ["--options-from", str(toy_run / AGENT_DIR), "--goals"], capture_output=True,
                             text=True, timeout=300)  # fmt: skip
     assert played.returncode == 0, played.stderr[-2000:]
-    record = json.loads(played.stdout.strip().splitlines()[-1])
+    record, goals = (json.loads(line) for line in played.stdout.strip().splitlines()[-2:])
     assert record["gate"] == "none" and record["prompt"] == toy_config().prompt and 0.0 <= record["mean"] <= 1.0
+    assert goals["split"] == "val" and goals["goal_recall"]["steps"] > 0  # the toy agent states no goal: recall 0
+    assert goals["goal_recall"]["in view"]["recall"] == 0.0
 
 
 def test_play_records_each_episode_and_pairs_two_agents_on_the_same_episodes(toy_run, tmp_path):
@@ -457,6 +459,42 @@ def test_teacher_agreement_splits_by_the_teachers_skill():
     assert rates["right_skill"] == pytest.approx(by_skill["turn left"]["share"])
     assert sum(v["share"] for v in by_skill.values()) == pytest.approx(1.0)
     assert 0.0 < by_skill["turn left"]["share"] < 1.0 and set(SUBSETS) <= set(rates)
+
+
+def test_goal_recall_reads_the_stated_goal_and_splits_steps_by_where_the_goals_object_is():
+    """An agent that states the teacher's own goal (the teacher itself, answering in the reasoned format) recalls
+    every goal; one that always explores recalls none but ``explore``; the kinds of step cover every step."""
+    from memctrl.agent.play import GOAL_KINDS, goal_recall
+    from memctrl.backbones.compact_prompts import stated_goal
+    from memctrl.envs.babyai.planner_policy import ContextPlanner, PlannerConfig
+
+    assert stated_goal("goal : pick up the red ball . executable_plan : [ pick up the red ball ]") == (
+        "pick up the red ball"
+    )
+    assert stated_goal("executable_plan: [turn left]") is None and stated_goal("") is None
+
+    class Reasoner:
+        def __init__(self, explore_only: bool):
+            self.explore_only = explore_only
+            self.planner = ContextPlanner(PlannerConfig(p_random_action=0.0, p_hallucinate=0.0, p_distract=0.0))
+
+        def act(self, observation, instruction, context, names):
+            response, goal = self.planner.act_with_goal(observation, instruction, context, names)
+            action = response["executable_plan"][0]["action_name"]
+            return compact_answer(action, "explore" if self.explore_only else goal)
+
+    teacher_like = goal_recall(Reasoner(False), split="val", episodes=2)
+    assert set(GOAL_KINDS) <= teacher_like.keys() and teacher_like["steps"] > 20
+    assert sum(teacher_like[kind]["share"] for kind in GOAL_KINDS) == pytest.approx(1.0)
+    assert teacher_like["in memory only"]["share"] > 0 and teacher_like["in view"]["share"] > 0
+    for kind in GOAL_KINDS:
+        if teacher_like[kind]["share"]:
+            assert teacher_like[kind]["recall"] == 1.0
+    # Off exploration the teacher draws no coin, so stating its goal it takes its action too.
+    assert teacher_like["in memory only"]["action_given_goal"] == 1.0
+    explorer = goal_recall(Reasoner(True), split="val", episodes=2)
+    assert explorer["explore"]["recall"] == 1.0
+    assert explorer["in view"]["recall"] == 0.0 and explorer["in memory only"]["explores"] == 1.0
 
 
 def test_a_warm_restart_starts_from_the_trained_agents_vocabulary_and_weights(toy_run, tmp_path):

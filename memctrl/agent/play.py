@@ -127,6 +127,68 @@ def teacher_agreement(
     return rates
 
 
+GOAL_KINDS = ("explore", "in view", "in memory only", "elsewhere")
+
+
+def goal_recall(
+    backbone: Any, *, split: str, episodes: int, horizon: int | None = 8, resolution: int = 56, seed: int = 0
+) -> dict[str, Any]:
+    """On the agent's own states, whether it knows what to do: the goal it states against the teacher's.
+
+    The agent plays each episode with complete memory at ``horizon`` (as DAgger plays it); the teacher labels
+    every state the agent reaches with its goal. Each step is of one kind of teacher goal (:data:`GOAL_KINDS`):
+    ``explore``; an object the goal names ``in view``; one only the memory shows (``in memory only``: the steps
+    where reading the memory decides); or ``elsewhere``. Per kind: its ``share`` of the steps, ``recall`` (the
+    agent states the teacher's goal), ``explores`` (it says "explore" instead) and, over the steps where it states
+    the teacher's goal, ``action_given_goal`` (its action is the teacher's too). An agent trained without the
+    reasoning step states no goal: every recall is 0.
+    """
+    from memctrl.agent.teacher import demonstrations
+    from memctrl.backbones.compact_prompts import stated_goal
+    from memctrl.backbones.decoding import decode_plan
+    from memctrl.envs.memory_env import EMPTY_PLAN
+
+    replies: list[str] = []
+
+    def actor(observation, instruction, context, names) -> str:
+        replies.append(backbone.act(observation, instruction, context, names))
+        return (decode_plan(replies[-1], names) or [EMPTY_PLAN])[0]
+
+    rng = np.random.default_rng(seed)
+    counts = {kind: {"steps": 0, "recall": 0, "explores": 0, "action": 0} for kind in GOAL_KINDS}
+    for subset in SUBSETS:
+        env = BabyAIEBEnv(subset, split=split, seed=seed, resolution=resolution)
+        for index in range(episodes):
+            replies.clear()
+            demos = demonstrations(env, index, policy="complete", rate=1.0, horizon=horizon, action_noise=0.0,
+                                   rng=rng, actor=actor)  # fmt: skip
+            for demo, reply in zip(demos, replies, strict=True):
+                count = counts[_goal_kind(demo)]
+                goal = stated_goal(reply)
+                count["steps"] += 1
+                count["recall"] += goal == demo.goal
+                count["explores"] += goal == "explore"
+                acted = (decode_plan(reply, demo.action_names) or [None])[0]
+                count["action"] += goal == demo.goal and acted == demo.action
+    total = sum(c["steps"] for c in counts.values())
+    return {
+        kind: {"share": c["steps"] / total, "recall": c["recall"] / max(1, c["steps"]),
+               "explores": c["explores"] / max(1, c["steps"]), "action_given_goal": c["action"] / max(1, c["recall"])}
+        for kind, c in counts.items()
+    } | {"steps": total}  # fmt: skip
+
+
+def _goal_kind(demo: Any) -> str:
+    """Where the object of the teacher's goal is: :data:`GOAL_KINDS`."""
+    if demo.goal == "explore":
+        return "explore"
+    if any(o["name"] in demo.goal for o in demo.observation["objects"]):
+        return "in view"
+    if any(o["name"] in demo.goal for entry in demo.context for o in entry.observation["objects"]):
+        return "in memory only"
+    return "elsewhere"
+
+
 def main() -> None:
     """``python -m memctrl.agent.play --agent D/agent --split val --gate complete``: one line of JSON per gate."""
     import argparse
@@ -159,6 +221,11 @@ def main() -> None:
         "--agreement",
         action="store_true",
         help="also the per-step agreement with the teacher on its own states",
+    )
+    parser.add_argument(
+        "--goals",
+        action="store_true",
+        help="also the goal the agent states on its own states against the teacher's, by where its object is",
     )
     parser.add_argument(
         "--against",
@@ -199,6 +266,12 @@ def main() -> None:
             resolution=options["image_size"],
         )  # fmt: skip
         print(json.dumps({"split": args.split, "teacher_agreement": _rounded(rates)}))
+    if args.goals:
+        goals = goal_recall(
+            backbone, split=args.split, episodes=args.episodes, horizon=args.horizon or None,
+            resolution=options["image_size"],
+        )  # fmt: skip
+        print(json.dumps({"split": args.split, "goal_recall": _rounded(goals)}))
 
 
 def _records(path: Path, parser: Any) -> list[dict[str, Any]]:

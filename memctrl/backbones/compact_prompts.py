@@ -17,6 +17,7 @@ arrays, in placeholder order) are returned next to them for the processor.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from typing import Any
 
@@ -103,6 +104,13 @@ def compact_messages(
         {"type": "text", "text": tail},
     ]
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
+
+
+def stated_goal(text: str) -> str | None:
+    """The goal a reasoned :func:`compact_answer` states (``"explore"``, ``"pick up the red ball"``), read from the
+    agent's decoded reply whatever spaces the tokenizer put around ``:`` and ``.``; None when it states none."""
+    match = re.match(r"\s*goal\s*:\s*(.*?)\s*\.\s*executable_plan", text)
+    return match.group(1) if match else None
 
 
 def compact_answer(action: str, goal: str | None = None) -> str:
