@@ -255,12 +255,12 @@ def test_play_needs_the_agents_options_and_takes_them_from_a_finished_agent_for_
     refused = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "Traceback" not in refused.stderr
     assert "pretrain.json does not exist" in refused.stderr and "--options-from" in refused.stderr
-    played = subprocess.run(command + ["--options-from", str(toy_run / AGENT_DIR), "--goals"], capture_output=True,
-                            text=True, timeout=300)  # fmt: skip
+    played = subprocess.run(command + ["--options-from", str(toy_run / AGENT_DIR), "--goals", "--split", "train"],
+                            capture_output=True, text=True, timeout=300)  # fmt: skip
     assert played.returncode == 0, played.stderr[-2000:]
     record, goals = (json.loads(line) for line in played.stdout.strip().splitlines()[-2:])
     assert record["gate"] == "none" and record["prompt"] == toy_config().prompt and 0.0 <= record["mean"] <= 1.0
-    assert goals["split"] == "val" and goals["goal_recall"]["steps"] > 0  # the toy agent states no goal: recall 0
+    assert record["split"] == goals["split"] == "train" and goals["goal_recall"]["steps"] > 0  # the toy agent states no goal: recall 0
     assert goals["goal_recall"]["in view"]["recall"] == 0.0
 
 

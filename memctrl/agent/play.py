@@ -199,7 +199,13 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=main.__doc__)
     parser.add_argument("--agent", required=True, help="a save_pretrained directory (D/agent)")
-    parser.add_argument("--split", choices=("val", "eval"), default="val")
+    parser.add_argument(
+        "--split",
+        choices=("train", "val", "eval"),
+        default="val",
+        help="val to choose settings, eval once at the end; train: the episodes it learned from (a fit no better "
+        "there than on val is underfitting)",
+    )
     parser.add_argument("--episodes", type=int, default=50, help="episodes per subset")
     parser.add_argument("--gates", nargs="*", choices=sorted(GATES), default=["complete", "none"])
     parser.add_argument("--horizon", type=int, default=8, help="entries handed to the agent; 0 = unlimited")
