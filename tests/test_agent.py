@@ -138,6 +138,66 @@ def test_with_an_actor_the_agent_plays_and_the_teacher_only_labels():
     assert labels <= set(demos[0].action_names) and labels != {"turn left"}  # the teacher would not spin
 
 
+def test_episodes_played_in_lockstep_are_the_episodes_played_one_by_one():
+    """``play_episodes``: agent-played episodes advance together, one batched actor call per step, and each ends
+    exactly as it would alone with the same random stream; the batch shrinks as episodes end."""
+    from memctrl.agent.teacher import play_episodes, teacher_episode
+
+    def policy_of(observation, instruction, context, names):  # deterministic, and state-dependent
+        return names[(observation["env_step"] + len(context)) % len(names)]
+
+    specs = [("base", 1), ("spatial", 2), ("long_horizon", 0), ("base", 4)]
+    alone = [
+        demonstrations(BabyAIEBEnv(subset, split="train", resolution=56), index, policy="random", rate=0.5,
+                       horizon=4, action_noise=0.0, rng=np.random.default_rng(k), actor=policy_of)
+        for k, (subset, index) in enumerate(specs)
+    ]  # fmt: skip
+    batches = []
+
+    def batch_actor(states):
+        batches.append(len(states))
+        return [policy_of(*state) for state in states]
+
+    games = [
+        teacher_episode(BabyAIEBEnv(subset, split="train", resolution=56), index, policy="random", rate=0.5,
+                        horizon=4, action_noise=0.0, rng=np.random.default_rng(k), played=True)
+        for k, (subset, index) in enumerate(specs)
+    ]  # fmt: skip
+    together = play_episodes(games, batch_actor)
+    for one, other in zip(alone, together, strict=True):
+        assert [(d.action, d.goal, len(d.context), d.observation["env_step"]) for d in one] == [
+            (d.action, d.goal, len(d.context), d.observation["env_step"]) for d in other
+        ]
+    assert batches[0] == len(specs) and batches == sorted(batches, reverse=True)
+    assert sum(batches) == sum(len(one) for one in alone)
+    with pytest.raises(ValueError, match="needs an actor"):
+        play_episodes([teacher_episode(BabyAIEBEnv("base", split="train", resolution=56), 0, policy="none",
+                                       rate=0.0, horizon=2, action_noise=0.0, rng=np.random.default_rng(0),
+                                       played=True)])  # fmt: skip
+
+
+def test_a_dagger_chunk_plays_the_agents_episodes_in_batches_at_its_share():
+    """``draw_chunk`` with an actor: about ``dagger_share`` of the episodes are the agent's, played
+    ``dagger_batch`` at a time; at share 0 the chunk is the teacher's alone."""
+    envs = {subset: BabyAIEBEnv(subset, split="train", resolution=56) for subset in SUBSETS}
+    cfg = toy_config(dagger_share=0.5, dagger_batch=4, steps_per_chunk=8)
+    batches, executed = [], []
+
+    def batch_actor(states):
+        batches.append(len(states))
+        executed.extend(id(state[0]) for state in states)
+        return ["turn left"] * len(states)
+
+    rows = [row for batch in data.draw_chunk(cfg, envs, 0, 0, batch_actor) for row in batch]
+    assert len(rows) == cfg.steps_per_chunk * cfg.batch_size and max(batches) <= 4 and batches[0] > 1
+    by_agent = sum(id(row.observation) in set(executed) for row in rows)
+    assert 0.2 < by_agent / len(rows) < 0.95  # the agent's share of the rows drawn (a spinning agent plays long)
+    calls = len(batches)
+    cfg.dagger_share = 0.0
+    teacher_only = [row for batch in data.draw_chunk(cfg, envs, 0, 0, batch_actor) for row in batch]
+    assert len(batches) == calls and len(teacher_only) == len(rows)  # at share 0 the actor is never called
+
+
 def test_dagger_pretraining_plays_the_agent_it_is_training(tmp_path):
     pretrain(toy_config(steps=6, dagger_share=1.0, dagger_start=0.5), tmp_path, seed=0, progress=False)
     summary = json.loads((tmp_path / AGENT_DIR / SUMMARY).read_text())
@@ -478,10 +538,13 @@ def test_goal_recall_reads_the_stated_goal_and_splits_steps_by_where_the_goals_o
             self.explore_only = explore_only
             self.planner = ContextPlanner(PlannerConfig(p_random_action=0.0, p_hallucinate=0.0, p_distract=0.0))
 
-        def act(self, observation, instruction, context, names):
-            response, goal = self.planner.act_with_goal(observation, instruction, context, names)
-            action = response["executable_plan"][0]["action_name"]
-            return compact_answer(action, "explore" if self.explore_only else goal)
+        def act_and_embed(self, observations, instructions, contexts, action_names):
+            texts = []
+            for state in zip(observations, instructions, contexts, action_names, strict=True):
+                response, goal = self.planner.act_with_goal(*state)
+                action = response["executable_plan"][0]["action_name"]
+                texts.append(compact_answer(action, "explore" if self.explore_only else goal))
+            return texts, torch.zeros(len(texts), 1)
 
     teacher_like = goal_recall(Reasoner(False), split="val", episodes=2)
     assert set(GOAL_KINDS) <= teacher_like.keys() and teacher_like["steps"] > 20

@@ -29,3 +29,9 @@ def test_prefix_reuse_plays_the_shipped_agent_with_the_options_it_was_trained_fo
                         "--episode-steps", "2")  # fmt: skip
     assert re.search(r"trained agent .*shipped \(lean prompt\), B = 2", out)
     assert re.search(r"^prefix_reuse_speedup_b2: \d+\.\d\d$", out, re.M)
+
+
+def test_dagger_lockstep_times_a_chunk_both_ways_with_the_shipped_agent():
+    out = run_benchmark("dagger_lockstep.py", "--steps", "2", "--batch", "2")
+    assert re.search(r"share 0\.5, 16 rows a chunk: [\d.]+ s one episode at a time, [\d.]+ s 2 in lockstep", out)
+    assert re.search(r"^dagger_lockstep_speedup: \d+\.\d\d$", out, re.M)

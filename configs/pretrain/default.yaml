@@ -37,6 +37,7 @@ action_noise: 0.1                     # chance per step of executing a random ac
 dagger_share: 0.0                     # DAgger: share of episodes the agent itself plays, the teacher labelling
                                       # (0.0 = plain behaviour cloning)
 dagger_start: 0.5                     # fraction of the budget (steps or time) spent before DAgger episodes begin
+dagger_batch: 8                       # DAgger episodes played in lockstep, one batched agent call per step
 vocab_episodes: 100                   # train episodes per subset whose prompts the vocabulary is collected from
 init_from: null                       # a trained agent directory to start from (its vocabulary and weights, a new
                                       # optimizer and schedule: a warm restart); null = from scratch. model.layers

@@ -16,7 +16,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from memctrl.agent.teacher import MEMORY_POLICIES, Actor, Demonstration, demonstrations
+from memctrl.agent.teacher import (
+    MEMORY_POLICIES,
+    BatchActor,
+    Demonstration,
+    demonstrations,
+    play_episodes,
+    teacher_episode,
+)
 from memctrl.agent.tokenizer import ASSISTANT, END, IMAGE
 from memctrl.backbones import prompts
 from memctrl.backbones.compact_prompts import compact_answer
@@ -28,28 +35,40 @@ IGNORE = -100  # label of a token the loss skips
 
 
 def draw_chunk(
-    cfg: Any, envs: dict[str, BabyAIEBEnv], seed: int, chunk: int, actor: Actor | None = None
+    cfg: Any, envs: dict[str, BabyAIEBEnv], seed: int, chunk: int, actor: BatchActor | None = None
 ) -> list[list[Demonstration]]:
     """Chunk ``chunk``'s ``cfg.steps_per_chunk`` batches of ``cfg.batch_size`` demonstrations.
 
     Episodes (subset, train index, memory policy, horizon) are drawn until the chunk is full; its rows are grouped
     by context length so a batch pads little, and the batches are shuffled. With an ``actor`` (the agent being
-    trained), each episode is played by it with chance ``cfg.dagger_share`` and labelled by the teacher (DAgger).
+    trained, on a batch of states), each episode is played by it with chance ``cfg.dagger_share`` and labelled by
+    the teacher (DAgger); those episodes wait until ``cfg.dagger_batch`` of them are drawn (or the chunk is full)
+    and then play in lockstep, each on its own env and random stream, one batched agent call per step.
     """
     rng = np.random.default_rng([seed, chunk])
     policies = memory_policies(cfg)
     need = cfg.steps_per_chunk * cfg.batch_size
     rows: list[Demonstration] = []
+    played: list = []  # teacher_episode generators the actor plays, not started yet
     while len(rows) < need:
         subset = SUBSETS[int(rng.integers(len(SUBSETS)))]
         policy = policies[int(rng.integers(len(policies)))]
         horizon = cfg.horizons[int(rng.integers(len(cfg.horizons)))]
         rate = float(rng.choice(cfg.random_rates))
-        player = actor if actor is not None and rng.random() < cfg.dagger_share else None
-        rows += demonstrations(
-            envs[subset], int(rng.integers(TRAIN_EPISODES)), policy=policy, rate=rate, horizon=horizon,
-            action_noise=cfg.action_noise, rng=rng, actor=player,
-        )  # fmt: skip
+        by_agent = actor is not None and rng.random() < cfg.dagger_share
+        index = int(rng.integers(TRAIN_EPISODES))
+        if by_agent:
+            env = BabyAIEBEnv(subset, split="train", resolution=envs[subset].resolution)
+            played.append(teacher_episode(
+                env, index, policy=policy, rate=rate, horizon=horizon, action_noise=0.0,
+                rng=np.random.default_rng(int(rng.integers(2**63))), played=True,
+            ))  # fmt: skip
+        else:
+            rows += demonstrations(envs[subset], index, policy=policy, rate=rate, horizon=horizon,
+                                   action_noise=cfg.action_noise, rng=rng)  # fmt: skip
+        if played and (len(played) >= cfg.dagger_batch or len(rows) >= need):
+            rows += [row for episode in play_episodes(played, actor) for row in episode]
+            played = []
     order = rng.permutation(len(rows))[:need]
     order = sorted(order, key=lambda i: len(rows[i].context))
     batches = [[rows[i] for i in order[k : k + cfg.batch_size]] for k in range(0, need, cfg.batch_size)]

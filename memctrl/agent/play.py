@@ -135,41 +135,37 @@ def goal_recall(
 ) -> dict[str, Any]:
     """On the agent's own states, whether it knows what to do: the goal it states against the teacher's.
 
-    The agent plays each episode with complete memory at ``horizon`` (as DAgger plays it); the teacher labels
-    every state the agent reaches with its goal. Each step is of one kind of teacher goal (:data:`GOAL_KINDS`):
+    The agent plays each subset's ``episodes`` with complete memory at ``horizon``, in lockstep (as DAgger plays
+    them); the teacher labels every state the agent reaches with its goal. Each step is of one kind of teacher goal (:data:`GOAL_KINDS`):
     ``explore``; an object the goal names ``in view``; one only the memory shows (``in memory only``: the steps
     where reading the memory decides); or ``elsewhere``. Per kind: its ``share`` of the steps, ``recall`` (the
     agent states the teacher's goal), ``explores`` (it says "explore" instead) and, over the steps where it states
     the teacher's goal, ``action_given_goal`` (its action is the teacher's too). An agent trained without the
     reasoning step states no goal: every recall is 0.
     """
-    from memctrl.agent.teacher import demonstrations
+    from memctrl.agent.teacher import backbone_actor, play_episodes, teacher_episode
     from memctrl.backbones.compact_prompts import stated_goal
     from memctrl.backbones.decoding import decode_plan
-    from memctrl.envs.memory_env import EMPTY_PLAN
 
-    replies: list[str] = []
+    replies: dict[int, str] = {}  # id of the observation the agent answered -> its reply
+    actor = backbone_actor(backbone, replies)
 
-    def actor(observation, instruction, context, names) -> str:
-        replies.append(backbone.act(observation, instruction, context, names))
-        return (decode_plan(replies[-1], names) or [EMPTY_PLAN])[0]
-
-    rng = np.random.default_rng(seed)
     counts = {kind: {"steps": 0, "recall": 0, "explores": 0, "action": 0} for kind in GOAL_KINDS}
-    for subset in SUBSETS:
-        env = BabyAIEBEnv(subset, split=split, seed=seed, resolution=resolution)
-        for index in range(episodes):
-            replies.clear()
-            demos = demonstrations(env, index, policy="complete", rate=1.0, horizon=horizon, action_noise=0.0,
-                                   rng=rng, actor=actor)  # fmt: skip
-            for demo, reply in zip(demos, replies, strict=True):
-                count = counts[_goal_kind(demo)]
-                goal = stated_goal(reply)
-                count["steps"] += 1
-                count["recall"] += goal == demo.goal
-                count["explores"] += goal == "explore"
-                acted = (decode_plan(reply, demo.action_names) or [None])[0]
-                count["action"] += goal == demo.goal and acted == demo.action
+    for number, subset in enumerate(SUBSETS):
+        games = [
+            teacher_episode(BabyAIEBEnv(subset, split=split, seed=seed, resolution=resolution), index,
+                            policy="complete", rate=1.0, horizon=horizon, action_noise=0.0,
+                            rng=np.random.default_rng([seed, number, index]), played=True)
+            for index in range(episodes)
+        ]  # fmt: skip
+        for demo in (demo for game in play_episodes(games, actor) for demo in game):
+            reply = replies[id(demo.observation)]
+            count, goal = counts[_goal_kind(demo)], stated_goal(reply)
+            acted = (decode_plan(reply, demo.action_names) or [None])[0]
+            count["steps"] += 1
+            count["recall"] += goal == demo.goal
+            count["explores"] += goal == "explore"
+            count["action"] += goal == demo.goal and acted == demo.action
     total = sum(c["steps"] for c in counts.values())
     return {
         kind: {"share": c["steps"] / total, "recall": c["recall"] / max(1, c["steps"]),

@@ -33,11 +33,9 @@ from transformers.utils import logging as hf_logging
 
 from memctrl.agent import data
 from memctrl.agent.model import SUMMARY, build_agent, load_deeper, parameter_count
-from memctrl.agent.teacher import Actor
+from memctrl.agent.teacher import BatchActor, backbone_actor
 from memctrl.agent.tokenizer import build_tokenizer
-from memctrl.backbones.decoding import decode_plan
 from memctrl.checkpoint import atomic_write_text, load_checkpoint, save_checkpoint
-from memctrl.envs.memory_env import EMPTY_PLAN
 from memctrl.errors import ConfigError
 from memctrl.progress import StageProgress
 from memctrl.rundir import differences, flatten
@@ -209,16 +207,10 @@ def _learning_rate(cfg: Any, step: int, time_used: float) -> float:
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
-def _actor(model, processor, cfg: Any, work: Path) -> Actor:
-    """The agent as it is now, as a DAgger actor: a saved copy played through ``HFBackbone`` (greedy), its answer
-    decoded by name; an unreadable answer is the empty plan, an invalid action, as in ``MemoryControlEnv``."""
-    backbone = _snapshot(model, processor, cfg, work / "dagger_agent")
-
-    def act(observation, instruction, context, action_names) -> str:
-        plan = decode_plan(backbone.act(observation, instruction, context, action_names), action_names)
-        return plan[0] if plan else EMPTY_PLAN
-
-    return act
+def _actor(model, processor, cfg: Any, work: Path) -> BatchActor:
+    """The agent as it is now, as a DAgger actor on a batch of states: a saved copy played through ``HFBackbone``
+    (greedy, one batched call a step)."""
+    return backbone_actor(_snapshot(model, processor, cfg, work / "dagger_agent"))
 
 
 def _validate(model, processor, cfg: Any, work: Path, step: int, seed: int) -> dict[str, Any]:

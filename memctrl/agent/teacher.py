@@ -17,7 +17,7 @@ mistakes rather than from random ones. BabyAI-EB's memory rule is on throughout.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,8 +30,11 @@ from memctrl.memory import KeepGate, MemoryBank, MemoryEntry, play_memory_step
 # rule: keep the first step, any view showing an object the context does not, and every go-through or put-down.
 MEMORY_POLICIES = ("complete", "none", "random", "rule")
 
-# An agent that picks the executed action: (observation, instruction, context, action names) -> action name.
+# What an agent acts on: (observation, instruction, context, action names).
+State = tuple[dict[str, Any], str, list[MemoryEntry], list[str]]
+# An agent that picks the executed action: a state's four parts -> action name; BatchActor: states -> names.
 Actor = Callable[[dict[str, Any], str, Sequence[MemoryEntry], Sequence[str]], str]
+BatchActor = Callable[[list[State]], list[str]]
 
 
 @dataclass
@@ -98,6 +101,24 @@ def demonstrations(
         rng: drives the policy, the noise and the teacher's exploration.
         actor: if given, it chooses every executed action (no ``action_noise``) and the teacher only labels.
     """
+    episode = teacher_episode(env, episode_index, policy=policy, rate=rate, horizon=horizon,
+                              action_noise=action_noise, rng=rng, played=actor is not None)  # fmt: skip
+    return play_episodes([episode], None if actor is None else lambda states: [actor(*s) for s in states])[0]
+
+
+def teacher_episode(
+    env: Any,
+    episode_index: int,
+    *,
+    policy: str,
+    rate: float,
+    horizon: int | None,
+    action_noise: float,
+    rng: np.random.Generator,
+    played: bool = False,
+) -> Generator[State, str, list[Demonstration]]:
+    """:func:`demonstrations` as a generator, for :func:`play_episodes`: with ``played`` it yields each state the
+    agent must act in and is sent the action it executed; it returns the episode's demonstrations."""
     if policy not in MEMORY_POLICIES:
         raise ValueError(f"memory policy {policy!r} is not one of {MEMORY_POLICIES}")
     teacher = ContextPlanner(
@@ -111,9 +132,52 @@ def demonstrations(
         response, goal = teacher.act_with_goal(observation, instruction, context, names)
         action = response["executable_plan"][0]["action_name"]
         out.append(Demonstration(observation, instruction, context, names, action, goal))
-        if actor is not None:
-            executed = actor(observation, instruction, context, names)
+        if played:
+            executed = yield observation, instruction, context, names
         else:
             executed = str(rng.choice(names)) if rng.random() < action_noise else action
         observation, _, done, _, _ = play_memory_step(env, bank, observation, executed, gate)
     return out
+
+
+def play_episodes(
+    episodes: Sequence[Generator[State, str, list[Demonstration]]], actor: BatchActor | None = None
+) -> list[list[Demonstration]]:
+    """Run :func:`teacher_episode` generators to their ends; those the agent plays advance in lockstep, one
+    ``actor`` call per step for all that are still running (a batched forward pass where the actor is one).
+    Returns each episode's demonstrations, in order."""
+    results: list[list[Demonstration] | None] = [None] * len(episodes)
+    waiting: dict[int, State] = {}
+
+    def advance(k: int, action: str | None) -> None:
+        try:
+            waiting[k] = episodes[k].send(action)
+        except StopIteration as end:
+            waiting.pop(k, None)
+            results[k] = end.value
+
+    for k in range(len(episodes)):
+        advance(k, None)
+    while waiting:
+        if actor is None:
+            raise ValueError("an episode the agent plays (played=True) needs an actor")
+        keys = list(waiting)
+        for k, action in zip(keys, actor([waiting[k] for k in keys]), strict=True):
+            advance(k, action)
+    return results  # type: ignore[return-value]
+
+
+def backbone_actor(backbone: Any, replies: dict[int, str] | None = None) -> BatchActor:
+    """A backbone (``act_and_embed``) as a :data:`BatchActor`: one batched call per lockstep step, each reply
+    decoded by name; an unreadable one is the empty plan, an invalid action, as ``MemoryControlEnv`` plays it.
+    ``replies``, if given, receives each reply under the ``id`` of the observation it answered."""
+    from memctrl.backbones.decoding import decode_plan
+    from memctrl.envs.memory_env import EMPTY_PLAN
+
+    def act(states: list[State]) -> list[str]:
+        texts, _ = backbone.act_and_embed(*(list(part) for part in zip(*states, strict=True)))
+        if replies is not None:
+            replies.update((id(state[0]), text) for state, text in zip(states, texts, strict=True))
+        return [(decode_plan(text, state[3]) or [EMPTY_PLAN])[0] for text, state in zip(texts, states, strict=True)]
+
+    return act
