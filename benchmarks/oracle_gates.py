@@ -28,9 +28,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
-from memctrl.backbones import decode_plan
 from memctrl.envs.babyai import BabyAIEBEnv
-from memctrl.envs.memory_env import EMPTY_PLAN
+from memctrl.envs.memory_env import first_action
 from memctrl.factories import make_backbone, make_embodied_env
 from memctrl.labels import changes_unseen
 from memctrl.memory import MemoryBank, MemoryEntry, update_memory
@@ -67,8 +66,7 @@ def play(cfg: DictConfig, gate: Gate) -> tuple[dict[str, float], float]:
             while not done:
                 context = bank.context()
                 response = backbone.act(obs, instruction, context, env.language_skill_set)
-                plan = decode_plan(response, list(env.language_skill_set))
-                action = plan[0] if plan else EMPTY_PLAN
+                action = first_action(response, env.language_skill_set)
                 next_obs, _, done, info = env.step(action, context=[e.observation for e in context])
                 keep = gate(backbone.planner, obs, instruction, context, action, info)
                 entry = MemoryEntry(observation=obs, action=action, feedback=info["env_feedback"],

@@ -47,8 +47,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from collectors.online import make_online_collector
-from memctrl.backbones import decode_plan
-from memctrl.envs.memory_env import EMPTY_PLAN
+from memctrl.envs.memory_env import EMPTY_PLAN, first_action
 from memctrl.factories import make_backbone, make_embodied_env, make_memory_env
 from memctrl.gates import make_gate
 from memctrl.heads import MemoryHead, make_memory_actor
@@ -135,8 +134,7 @@ def bare_loop(
         bits = keep(embeddings)
         finished = []
         for k, env in enumerate(envs):
-            plan = decode_plan(responses[k], list(env.language_skill_set))
-            action = plan[0] if plan else EMPTY_PLAN
+            action = first_action(responses[k], env.language_skill_set)
             context = [entry.observation for entry in banks[k].context()]
             next_observation, _, done, info = env.step(action, reasoning=responses[k], context=context)
             step = int(observations[k].get("env_step", 0))

@@ -136,16 +136,16 @@ def goal_recall(
     """On the agent's own states, whether it knows what to do: the goal it states against the teacher's.
 
     The agent plays each subset's ``episodes`` with complete memory at ``horizon``, in lockstep (as DAgger plays
-    them); the teacher labels every state the agent reaches with its goal. Each step is of one kind of teacher goal (:data:`GOAL_KINDS`):
-    ``explore``; an object the goal names ``in view``; one only the memory shows (``in memory only``: the steps
-    where reading the memory decides); or ``elsewhere``. Per kind: its ``share`` of the steps, ``recall`` (the
+    them); the teacher labels every state the agent reaches with its goal. Each step is of one kind of teacher
+    goal (:data:`GOAL_KINDS`): ``explore``; an object the goal names ``in view``; one only the memory shows (``in
+    memory only``: the steps where reading the memory decides); or ``elsewhere``. Per kind: its ``share`` of the steps, ``recall`` (the
     agent states the teacher's goal), ``explores`` (it says "explore" instead) and, over the steps where it states
     the teacher's goal, ``action_given_goal`` (its action is the teacher's too). An agent trained without the
     reasoning step states no goal: every recall is 0.
     """
     from memctrl.agent.teacher import backbone_actor, play_episodes, teacher_episode
     from memctrl.backbones.compact_prompts import stated_goal
-    from memctrl.backbones.decoding import decode_plan
+    from memctrl.envs.memory_env import first_action
 
     replies: dict[int, str] = {}  # id of the observation the agent answered -> its reply
     actor = backbone_actor(backbone, replies)
@@ -161,7 +161,7 @@ def goal_recall(
         for demo in (demo for game in play_episodes(games, actor) for demo in game):
             reply = replies[id(demo.observation)]
             count, goal = counts[_goal_kind(demo)], stated_goal(reply)
-            acted = (decode_plan(reply, demo.action_names) or [None])[0]
+            acted = first_action(reply, demo.action_names)  # what the actor executed
             count["steps"] += 1
             count["recall"] += goal == demo.goal
             count["explores"] += goal == "explore"
@@ -262,18 +262,13 @@ def main() -> None:
         if rivals is not None:
             record["minus_against"] = _paired_against(rivals, record, outcomes, args, parser)
         print(json.dumps(record | {"outcomes": outcomes}), flush=True)
-    if args.agreement:
-        rates = teacher_agreement(
-            backbone, split=args.split, episodes=args.episodes, horizon=args.horizon or None,
-            resolution=options["image_size"],
-        )  # fmt: skip
-        print(json.dumps({"split": args.split, "teacher_agreement": _rounded(rates)}))
-    if args.goals:
-        goals = goal_recall(
-            backbone, split=args.split, episodes=args.episodes, horizon=args.horizon or None,
-            resolution=options["image_size"],
-        )  # fmt: skip
-        print(json.dumps({"split": args.split, "goal_recall": _rounded(goals)}))
+    for wanted, measure in ((args.agreement, teacher_agreement), (args.goals, goal_recall)):
+        if wanted:
+            rates = measure(
+                backbone, split=args.split, episodes=args.episodes, horizon=args.horizon or None,
+                resolution=options["image_size"],
+            )  # fmt: skip
+            print(json.dumps({"split": args.split, measure.__name__: _rounded(rates)}))
 
 
 def _records(path: Path, parser: Any) -> list[dict[str, Any]]:

@@ -70,9 +70,8 @@ def play_trace(agent_dir: Path, *, episodes: int = TRACE_EPISODES, steps: int = 
 
 
 def _play(backbone: Any, options: dict[str, Any], episodes: int, steps: int, trace: dict[str, list[str]]) -> None:
-    from memctrl.backbones.decoding import decode_plan
     from memctrl.envs.babyai import SUBSETS, BabyAIEBEnv
-    from memctrl.envs.memory_env import EMPTY_PLAN
+    from memctrl.envs.memory_env import first_action
     from memctrl.memory import MemoryBank, play_memory_step
 
     for subset in SUBSETS:
@@ -83,8 +82,7 @@ def _play(backbone: Any, options: dict[str, Any], episodes: int, steps: int, tra
             for _ in range(steps):
                 texts, _ = backbone.act_and_embed([observation], [env.episode_language_instruction], [bank.context()],
                                                   [names])  # fmt: skip
-                plan = decode_plan(texts[0], names)
-                action = plan[0] if plan else EMPTY_PLAN  # unreadable: an invalid action, as MemoryControlEnv plays it
+                action = first_action(texts[0], names)  # unreadable: an invalid action, as MemoryControlEnv plays it
                 actions.append(action)
                 step = play_memory_step(env, bank, observation, action, True, reasoning=texts[0])
                 observation = step.observation

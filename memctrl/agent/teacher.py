@@ -171,13 +171,12 @@ def backbone_actor(backbone: Any, replies: dict[int, str] | None = None) -> Batc
     """A backbone (``act_and_embed``) as a :data:`BatchActor`: one batched call per lockstep step, each reply
     decoded by name; an unreadable one is the empty plan, an invalid action, as ``MemoryControlEnv`` plays it.
     ``replies``, if given, receives each reply under the ``id`` of the observation it answered."""
-    from memctrl.backbones.decoding import decode_plan
-    from memctrl.envs.memory_env import EMPTY_PLAN
+    from memctrl.envs.memory_env import first_action
 
     def act(states: list[State]) -> list[str]:
         texts, _ = backbone.act_and_embed(*(list(part) for part in zip(*states, strict=True)))
         if replies is not None:
             replies.update((id(state[0]), text) for state, text in zip(states, texts, strict=True))
-        return [(decode_plan(text, state[3]) or [EMPTY_PLAN])[0] for text, state in zip(texts, states, strict=True)]
+        return [first_action(text, state[3]) for text, state in zip(texts, states, strict=True)]
 
     return act

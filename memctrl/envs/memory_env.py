@@ -46,6 +46,15 @@ from memctrl.gates import keep_rule
 from memctrl.memory import MemoryBank, play_memory_step
 
 EMPTY_PLAN = ""  # handed to the embodied env when no valid action was decoded; the env says what it costs
+
+
+def first_action(response: str, action_names: Sequence[str]) -> str:
+    """The action a response's plan starts with, decoded by name; :data:`EMPTY_PLAN` (an invalid action, as this
+    env plays it) when no action can be read."""
+    plan = decode_plan(response, list(action_names))
+    return plan[0] if plan else EMPTY_PLAN
+
+
 # When the agent is asked for a plan: at every env step (MemCtrl's), or as EmbodiedBench's evaluator asks.
 CONTROL_LOOPS = ("memctrl", "eb")
 
