@@ -291,6 +291,19 @@ def test_other_settings_stop_a_reuse_or_a_resume_naming_each_changed_key(toy_run
     assert not (tmp_path / AGENT_DIR).exists()
 
 
+def test_a_checkpoint_from_before_dagger_batch_resumes_without_dagger_and_stops_with_it(toy_run, tmp_path):
+    from memctrl.agent.pretrain import _check_settings
+    from memctrl.errors import ConfigError
+
+    state = torch.load(toy_run / WORK_DIR / "checkpoint.pt", weights_only=True)
+    settings = json.loads(state["settings"])
+    assert settings["dagger_share"] == 0.0 and "dagger_batch" in settings
+    old = {key: value for key, value in settings.items() if key != "dagger_batch"}  # as written before 2026-12-25
+    _check_settings(json.dumps(old), settings, tmp_path, "resumed")  # no DAgger: the key changes nothing
+    with pytest.raises(ConfigError, match=r"dagger_batch: None -> 8"):
+        _check_settings(json.dumps({**old, "dagger_share": 0.5}), {**settings, "dagger_share": 0.5}, tmp_path, "resumed")
+
+
 def test_the_command_line_states_other_settings_in_one_line_and_exits_2(toy_run):
     import subprocess
     import sys

@@ -247,13 +247,18 @@ def _settings(cfg: Any, seed: int) -> dict[str, Any]:
 
 def _check_settings(recorded: str | None, settings: dict[str, Any], where: Path, verb: str) -> None:
     """Stop when ``where`` was made with other settings than ``settings``; a file written before settings were
-    recorded (2026-12-24) is resumed or reused with a printed note."""
+    recorded (2026-12-24) is resumed or reused with a printed note. A file written before ``dagger_batch``
+    existed (2026-12-25) matches any value where neither run plays DAgger, as it changes nothing there; a DAgger
+    run recorded without it drew its episodes one at a time on the chunk's random stream, which no setting repeats."""
     if recorded is None:
         print(
             f"[pretrain] {where} records no settings (written before they were recorded); {verb} with these"
         )
         return
-    changed = differences(json.loads(recorded), settings)
+    recorded = json.loads(recorded)
+    if "dagger_batch" not in recorded and not recorded.get("dagger_share") and not settings.get("dagger_share"):
+        recorded["dagger_batch"] = settings.get("dagger_batch")  # written before it existed; inert without DAgger
+    changed = differences(recorded, settings)
     if changed:
         raise ConfigError(
             f"{where} was made with other settings than this run's ({changed}); nothing was changed. "
