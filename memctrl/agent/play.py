@@ -262,13 +262,14 @@ def main() -> None:
         if rivals is not None:
             record["minus_against"] = _paired_against(rivals, record, outcomes, args, parser)
         print(json.dumps(record | {"outcomes": outcomes}), flush=True)
-    for wanted, measure in ((args.agreement, teacher_agreement), (args.goals, goal_recall)):
+    for wanted, key, measure in ((args.agreement, "teacher_agreement", teacher_agreement),
+                                 (args.goals, "goal_recall", goal_recall)):  # fmt: skip
         if wanted:
             rates = measure(
                 backbone, split=args.split, episodes=args.episodes, horizon=args.horizon or None,
                 resolution=options["image_size"],
             )  # fmt: skip
-            print(json.dumps({"split": args.split, measure.__name__: _rounded(rates)}))
+            print(json.dumps({"split": args.split, key: _rounded(rates)}))
 
 
 def _records(path: Path, parser: Any) -> list[dict[str, Any]]:
