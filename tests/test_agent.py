@@ -304,6 +304,20 @@ def test_a_checkpoint_from_before_dagger_batch_resumes_without_dagger_and_stops_
         _check_settings(json.dumps({**old, "dagger_share": 0.5}), {**settings, "dagger_share": 0.5}, tmp_path, "resumed")
 
 
+def test_a_checkpoint_from_before_sighting_resumes_as_sighting_false_and_stops_for_true(toy_run, tmp_path):
+    """``pretrain.sighting`` came after the shipped pieces were recorded: a record without it had no sighting."""
+    from memctrl.agent.pretrain import _check_settings
+    from memctrl.errors import ConfigError
+
+    state = torch.load(toy_run / WORK_DIR / "checkpoint.pt", weights_only=True)
+    settings = json.loads(state["settings"])
+    assert settings["sighting"] is False
+    old = {key: value for key, value in settings.items() if key != "sighting"}  # as recorded before it existed
+    _check_settings(json.dumps(old), settings, tmp_path, "resumed")
+    with pytest.raises(ConfigError, match=r"sighting: False -> True"):
+        _check_settings(json.dumps(old), {**settings, "sighting": True}, tmp_path, "resumed")
+
+
 def test_the_command_line_states_other_settings_in_one_line_and_exits_2(toy_run):
     import subprocess
     import sys
@@ -538,6 +552,7 @@ def test_goal_recall_reads_the_stated_goal_and_splits_steps_by_where_the_goals_o
     """An agent that states the teacher's own goal (the teacher itself, answering in the reasoned format) recalls
     every goal; one that always explores recalls none but ``explore``; the kinds of step cover every step."""
     from memctrl.agent.play import GOAL_KINDS, goal_recall
+    from memctrl.agent.teacher import sighting
     from memctrl.backbones.compact_prompts import stated_goal
     from memctrl.envs.babyai.planner_policy import ContextPlanner, PlannerConfig
 
@@ -547,8 +562,8 @@ def test_goal_recall_reads_the_stated_goal_and_splits_steps_by_where_the_goals_o
     assert stated_goal("executable_plan: [turn left]") is None and stated_goal("") is None
 
     class Reasoner:
-        def __init__(self, explore_only: bool):
-            self.explore_only = explore_only
+        def __init__(self, explore_only: bool, sighting: bool = False):
+            self.explore_only, self.sighting = explore_only, sighting
             self.planner = ContextPlanner(PlannerConfig(p_random_action=0.0, p_hallucinate=0.0, p_distract=0.0))
 
         def act_and_embed(self, observations, instructions, contexts, action_names):
@@ -556,7 +571,9 @@ def test_goal_recall_reads_the_stated_goal_and_splits_steps_by_where_the_goals_o
             for state in zip(observations, instructions, contexts, action_names, strict=True):
                 response, goal = self.planner.act_with_goal(*state)
                 action = response["executable_plan"][0]["action_name"]
-                texts.append(compact_answer(action, "explore" if self.explore_only else goal))
+                said = "explore" if self.explore_only else goal
+                seen = sighting(said, state[0], state[2]) if self.sighting else None
+                texts.append(compact_answer(action, said, seen))
             return texts, torch.zeros(len(texts), 1)
 
     teacher_like = goal_recall(Reasoner(False), split="val", episodes=2)
@@ -568,6 +585,9 @@ def test_goal_recall_reads_the_stated_goal_and_splits_steps_by_where_the_goals_o
             assert teacher_like[kind]["recall"] == 1.0
     # Off exploration the teacher draws no coin, so stating its goal it takes its action too.
     assert teacher_like["in memory only"]["action_given_goal"] == 1.0
+    assert teacher_like["in memory only"]["sighting_given_goal"] == 0.0  # it says no step
+    pointer = goal_recall(Reasoner(False, sighting=True), split="val", episodes=2)
+    assert all(pointer[kind]["sighting_given_goal"] == 1.0 for kind in GOAL_KINDS if pointer[kind]["share"])
     explorer = goal_recall(Reasoner(True), split="val", episodes=2)
     assert explorer["explore"]["recall"] == 1.0
     assert explorer["in view"]["recall"] == 0.0 and explorer["in memory only"]["explores"] == 1.0
@@ -651,6 +671,62 @@ def test_with_reasoning_the_label_states_the_goal_before_the_plan(toy_run):
         assert decode_plan(text, demo.action_names) == [demo.action]
         assert (plain["labels"] != data.IGNORE).sum() < (reasoned["labels"] != data.IGNORE).sum()
     assert compact_answer("turn left") == "executable_plan: [turn left]"  # without a goal, as before
+
+
+def test_the_sighting_is_the_latest_step_whose_view_shows_the_object_the_goal_needs_next():
+    """``teacher.sighting``: the current step when the object is in view, else the latest context entry showing it
+    (the one a memory line ``Step s:`` names); for a put while holding the object, the place's object; none while
+    exploring."""
+    from memctrl.agent.teacher import sighting
+    from memctrl.envs.babyai.planner_policy import EXPLORE
+
+    def shows(view, name):
+        return any(o["name"] == name for o in view["objects"])
+
+    kinds = set()
+    for subset, index in (("long_horizon", 2), ("spatial", 0), ("complex_instruction", 1)):
+        env = BabyAIEBEnv(subset, split="train", render=False)
+        for demo in demonstrations(env, index, policy="complete", rate=1.0, horizon=4, action_noise=0.0,
+                                   rng=np.random.default_rng(0)):  # fmt: skip
+            if demo.goal == EXPLORE:
+                assert demo.seen is None
+                continue
+            name = demo.goal.rsplit("the ", 1)[-1]
+            if shows(demo.observation, name):
+                assert demo.seen == demo.observation["env_step"]
+                kinds.add("in view")
+            else:
+                showing = [entry.step for entry in demo.context if shows(entry.observation, name)]
+                assert showing and demo.seen == max(showing) < demo.observation["env_step"]
+                kinds.add("memory")
+    assert kinds == {"in view", "memory"}
+    view = {"env_step": 7, "objects": [{"name": "red ball"}]}
+    assert sighting("put the red ball next to the blue box", view, []) is None  # the box is nowhere to be read
+    assert sighting("pick up the red ball", view, []) == 7 and sighting(EXPLORE, view, []) is None
+
+
+def test_with_sighting_the_label_says_where_the_goals_object_was_seen_in_the_shipped_vocabulary():
+    """``pretrain.sighting``: ``goal: <goal>. seen at step <s>. executable_plan: [<action>]``, in tokens of the
+    shipped agent's vocabulary (a warm restart keeps it), and both readers find what it says."""
+    from memctrl.agent.shipped import SHIPPED_DIR
+    from memctrl.backbones.compact_prompts import stated_goal, stated_sighting
+
+    env = BabyAIEBEnv("long_horizon", split="val", resolution=56)
+    demos = demonstrations(env, 0, policy="complete", rate=1.0, horizon=8, action_noise=0.0,
+                           rng=np.random.default_rng(1))  # fmt: skip
+    processor = AutoProcessor.from_pretrained(SHIPPED_DIR)
+    tokenizer, cfg = processor.tokenizer, toy_config(reasoning=True, sighting=True)
+    said = 0
+    for demo in demos[:12]:
+        batch = data.encode(processor, [demo], cfg)
+        answer = batch["input_ids"][0, batch["labels"][0] != data.IGNORE]
+        text = tokenizer.decode(answer, skip_special_tokens=True)
+        assert tokenizer.unk_token_id not in answer.tolist()
+        assert stated_goal(text) == demo.goal and stated_sighting(text) == demo.seen
+        assert decode_plan(text, demo.action_names) == [demo.action]
+        said += demo.seen is not None
+    assert said > 0
+    assert data.answer_text(demos[0], toy_config(reasoning=False, sighting=True)) == compact_answer(demos[0].action)
 
 
 def test_an_agent_trained_with_reasoning_plays_through_hfbackbone(tmp_path):

@@ -27,6 +27,9 @@ image_size: 56                        # px, = 7 view tiles x model.patch_size (o
 max_new_tokens: 16                    # tokens; the compact answer is about 11 (about 20 with reasoning)
 reasoning: false                      # the answer states the teacher's current goal first ("goal: pick up the red
                                       # ball. executable_plan: [...]"; "goal: explore" while its object is unknown)
+sighting: false                       # with reasoning: the answer also says at which step the goal's object was last seen
+                                      # ("goal: pick up the red ball. seen at step 3. executable_plan: [...]": the current
+                                      # step when in view, else the memory entry showing it; teacher.sighting)
 
 # Demonstrations (teacher.py): ContextPlanner with every imperfection off, on contexts from mixed memory policies.
 horizons: [2, 4, 8, null]             # context horizons drawn per episode (null = unlimited)

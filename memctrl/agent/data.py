@@ -102,8 +102,7 @@ def encode(processor: Any, batch: list[Demonstration], cfg: Any) -> dict[str, to
     for demo in batch:
         messages, arrays = chat(demo, cfg)
         prompt = processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
-        goal = demo.goal if getattr(cfg, "reasoning", False) else None
-        texts.append(f"{prompt}{compact_answer(demo.action, goal)} {END}")
+        texts.append(f"{prompt}{answer_text(demo, cfg)} {END}")
         images.append([resize_image(array, cfg.image_size) for array in arrays])
     side, processor.tokenizer.padding_side = processor.tokenizer.padding_side, "right"
     try:
@@ -120,6 +119,14 @@ def encode(processor: Any, batch: list[Demonstration], cfg: Any) -> dict[str, to
     answer = (positions[None] > start[:, None]) & inputs["attention_mask"].bool()
     inputs["labels"] = torch.where(answer, ids, torch.full_like(ids, IGNORE))
     return dict(inputs)
+
+
+def answer_text(demo: Demonstration, cfg: Any) -> str:
+    """The teacher's answer the agent learns to give: the action, after the goal with ``pretrain.reasoning``, and
+    after the step its object was last seen at with ``pretrain.sighting`` as well (``compact_answer``)."""
+    if not getattr(cfg, "reasoning", False):
+        return compact_answer(demo.action)
+    return compact_answer(demo.action, demo.goal, demo.seen if getattr(cfg, "sighting", False) else None)
 
 
 def prompt_labels(processor: Any, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -168,7 +175,7 @@ def corpus(cfg: Any, seed: int) -> list[str]:
                 rng=rng,
             )  # fmt: skip
             if getattr(cfg, "reasoning", False):  # the answers' goals: words of the instructions, "goal" and "explore"
-                texts += [compact_answer(demo.action, demo.goal) for demo in demos]
+                texts += [answer_text(demo, cfg) for demo in demos]
             for demo in demos[:: max(1, len(demos) // 3)]:
                 demo.observation = {**demo.observation, "head_rgb": None}
                 for style in prompts.PROMPT_STYLES:

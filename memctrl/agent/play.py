@@ -140,17 +140,20 @@ def goal_recall(
     goal (:data:`GOAL_KINDS`): ``explore``; an object the goal names ``in view``; one only the memory shows (``in
     memory only``: the steps where reading the memory decides); or ``elsewhere``. Per kind: its ``share`` of the steps, ``recall`` (the
     agent states the teacher's goal), ``explores`` (it says "explore" instead) and, over the steps where it states
-    the teacher's goal, ``action_given_goal`` (its action is the teacher's too). An agent trained without the
-    reasoning step states no goal: every recall is 0.
+    the teacher's goal, ``action_given_goal`` (its action is the teacher's too) and ``sighting_given_goal`` (it
+    also says the step the teacher's :func:`~memctrl.agent.teacher.sighting` gives; on ``explore`` steps there is
+    none to say, so saying none counts). An agent trained without the reasoning step states no goal: every recall
+    is 0; one trained without ``pretrain.sighting`` says no step: its ``sighting_given_goal`` is 0 but on
+    ``explore``.
     """
     from memctrl.agent.teacher import backbone_actor, play_episodes, teacher_episode
-    from memctrl.backbones.compact_prompts import stated_goal
+    from memctrl.backbones.compact_prompts import stated_goal, stated_sighting
     from memctrl.envs.memory_env import first_action
 
     replies: dict[int, str] = {}  # id of the observation the agent answered -> its reply
     actor = backbone_actor(backbone, replies)
 
-    counts = {kind: {"steps": 0, "recall": 0, "explores": 0, "action": 0} for kind in GOAL_KINDS}
+    counts = {kind: {"steps": 0, "recall": 0, "explores": 0, "action": 0, "seen": 0} for kind in GOAL_KINDS}
     for number, subset in enumerate(SUBSETS):
         games = [
             teacher_episode(BabyAIEBEnv(subset, split=split, seed=seed, resolution=resolution), index,
@@ -166,10 +169,12 @@ def goal_recall(
             count["recall"] += goal == demo.goal
             count["explores"] += goal == "explore"
             count["action"] += goal == demo.goal and acted == demo.action
+            count["seen"] += goal == demo.goal and stated_sighting(reply) == demo.seen
     total = sum(c["steps"] for c in counts.values())
     return {
         kind: {"share": c["steps"] / total, "recall": c["recall"] / max(1, c["steps"]),
-               "explores": c["explores"] / max(1, c["steps"]), "action_given_goal": c["action"] / max(1, c["recall"])}
+               "explores": c["explores"] / max(1, c["steps"]), "action_given_goal": c["action"] / max(1, c["recall"]),
+               "sighting_given_goal": c["seen"] / max(1, c["recall"])}
         for kind, c in counts.items()
     } | {"steps": total}  # fmt: skip
 

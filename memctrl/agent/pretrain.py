@@ -42,6 +42,8 @@ from memctrl.rundir import differences, flatten
 
 AGENT_DIR, WORK_DIR = "agent", "pretrain"
 STAGE = "pretrain"
+# Settings added after runs were recorded, each with the one value those runs had (as rundir.ADDED_KEYS).
+ADDED_SETTINGS: dict[str, Any] = {"sighting": False}
 
 
 def is_finished(agent_dir: Path) -> bool:
@@ -247,7 +249,8 @@ def _settings(cfg: Any, seed: int) -> dict[str, Any]:
 
 def _check_settings(recorded: str | None, settings: dict[str, Any], where: Path, verb: str) -> None:
     """Stop when ``where`` was made with other settings than ``settings``; a file written before settings were
-    recorded (2026-12-24) is resumed or reused with a printed note. A file written before ``dagger_batch``
+    recorded (2026-12-24) is resumed or reused with a printed note; one recorded before a key of
+    :data:`ADDED_SETTINGS` existed had its value. A file written before ``dagger_batch``
     existed (2026-12-25) matches any value where neither run plays DAgger, as it changes nothing there; a DAgger
     run recorded without it drew its episodes one at a time on the chunk's random stream, which no setting repeats."""
     if recorded is None:
@@ -255,7 +258,7 @@ def _check_settings(recorded: str | None, settings: dict[str, Any], where: Path,
             f"[pretrain] {where} records no settings (written before they were recorded); {verb} with these"
         )
         return
-    recorded = json.loads(recorded)
+    recorded = {**{k: v for k, v in ADDED_SETTINGS.items() if k in settings}, **json.loads(recorded)}
     if "dagger_batch" not in recorded and not recorded.get("dagger_share") and not settings.get("dagger_share"):
         recorded["dagger_batch"] = settings.get("dagger_batch")  # written before it existed; inert without DAgger
     changed = differences(recorded, settings)

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from memctrl.envs.babyai.planner_policy import ContextPlanner, PlannerConfig
+from memctrl.envs.babyai.planner_policy import EXPLORE, ContextPlanner, PlannerConfig
 from memctrl.memory import KeepGate, MemoryBank, MemoryEntry, play_memory_step
 
 # complete: keep every step; none: keep nothing; random: keep each step with a rate drawn per episode;
@@ -47,6 +47,35 @@ class Demonstration:
     action_names: list[str]
     action: str
     goal: str | None = None  # the teacher's current goal, its objects resolved, or "explore"
+
+    @property
+    def seen(self) -> int | None:
+        """:func:`sighting` of this step's goal: where the agent can read the object it needs next."""
+        return sighting(self.goal, self.observation, self.context)
+
+
+def sighting(goal: str | None, observation: dict[str, Any], context: Sequence[MemoryEntry]) -> int | None:
+    """The step at which the object ``goal`` acts on next was last seen: the current step when it is in view,
+    else the latest context entry whose view shows it; ``None`` for no goal or ``"explore"``. The object acted on
+    next is the goal's last ``the``: ``"pick up the red ball"`` -> red ball, ``"put the red ball next to the
+    blue box"`` (said while holding the ball) -> blue box.
+
+    Examples:
+        >>> sighting("go to the red ball", {"env_step": 5, "objects": [{"name": "red ball"}]}, [])
+        5
+        >>> sighting("explore", {"env_step": 5, "objects": []}, []) is None
+        True
+    """
+    if not goal or goal == EXPLORE:
+        return None
+    name = goal.rsplit("the ", 1)[-1]
+
+    def shows(view: dict[str, Any]) -> bool:
+        return any(o["name"] == name for o in view["objects"])
+
+    if shows(observation):
+        return observation["env_step"]
+    return max((entry.step for entry in context if shows(entry.observation)), default=None)
 
 
 def rule_keep(entry: MemoryEntry, context: Sequence[MemoryEntry]) -> bool:

@@ -109,13 +109,26 @@ def compact_messages(
 def stated_goal(text: str) -> str | None:
     """The goal a reasoned :func:`compact_answer` states (``"explore"``, ``"pick up the red ball"``), read from the
     agent's decoded reply whatever spaces the tokenizer put around ``:`` and ``.``; None when it states none."""
-    match = re.match(r"\s*goal\s*:\s*(.*?)\s*\.\s*executable_plan", text)
+    match = re.match(rf"\s*goal\s*:\s*(.*?)\s*\.\s*(?:{_SEEN}\s*)?executable_plan", text)
     return match.group(1) if match else None
 
 
-def compact_answer(action: str, goal: str | None = None) -> str:
+def stated_sighting(text: str) -> int | None:
+    """The step a reasoned :func:`compact_answer` says its goal's object was seen at; None when it says none."""
+    match = re.match(rf"\s*goal\s*:\s*.*?\.\s*{_SEEN}", text)
+    return int(match.group(1)) if match else None
+
+
+_SEEN = r"seen\s+at\s+step\s+(\d+)\s*\."  # the sighting clause of a reasoned answer
+
+
+def compact_answer(action: str, goal: str | None = None, seen: int | None = None) -> str:
     """The reply the compact prompt asks for (what an agent trained on it says); with a ``goal``, a short
     reasoning step first (``goal: pick up the red ball. executable_plan: [...]``), as EmbodiedBench's answer
-    reasons before its ``executable_plan``."""
+    reasons before its ``executable_plan``; with ``seen`` too, the step at which the goal's object was last seen
+    (``goal: pick up the red ball. seen at step 3. executable_plan: [...]``: the current step when it is in view,
+    else the memory entry that shows it)."""
     answer = COMPACT_ANSWER.format(action=action)
-    return f"goal: {goal}. {answer}" if goal else answer
+    if not goal:
+        return answer
+    return f"goal: {goal}. seen at step {seen}. {answer}" if seen is not None else f"goal: {goal}. {answer}"
