@@ -1,0 +1,9 @@
+- pretrain=sighting
+- output_dir=training/agent_v9s
+- seed=9
+- pretrain.lr=5.0e-4
+- pretrain.time_limit_min=150
+- pretrain.dagger_share=0.5
+- pretrain.dagger_start=0.0
+- pretrain.steps_per_chunk=100
+- progress=false
