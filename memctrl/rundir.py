@@ -218,9 +218,11 @@ def artifact_records(run: RunDir, paths: list[Path]) -> dict[str, dict[str, Any]
     return {run.relative(f): {"size": f.stat().st_size, "sha256": file_digest(f)} for f in files}
 
 
-def differences(recorded: dict[str, Any], now: dict[str, Any]) -> str:
-    """``"key: recorded -> now; ..."`` for every flat key whose value differs ("" when none does)."""
-    recorded = {**{k: v for k, v in ADDED_KEYS.items() if k in now}, **recorded}
+def differences(recorded: dict[str, Any], now: dict[str, Any], added: dict[str, Any] | None = None) -> str:
+    """``"key: recorded -> now; ..."`` for every flat key whose value differs ("" when none does). A key of
+    ``added`` (default :data:`ADDED_KEYS`) that ``now`` holds and ``recorded`` lacks reads as its value there."""
+    added = ADDED_KEYS if added is None else added
+    recorded = {**{k: v for k, v in added.items() if k in now}, **recorded}
     differ = sorted(k for k in recorded.keys() | now.keys() if recorded.get(k) != now.get(k))
     return "; ".join(f"{k}: {recorded.get(k)!r} -> {now.get(k)!r}" for k in differ)
 

@@ -42,7 +42,7 @@ from memctrl.rundir import differences, flatten
 
 AGENT_DIR, WORK_DIR = "agent", "pretrain"
 STAGE = "pretrain"
-# Settings added after runs were recorded, each with the one value those runs had (as rundir.ADDED_KEYS).
+# Settings added after runs were recorded, each with the one value those runs had (rundir.differences' added).
 ADDED_SETTINGS: dict[str, Any] = {"sighting": False}
 
 
@@ -258,10 +258,10 @@ def _check_settings(recorded: str | None, settings: dict[str, Any], where: Path,
             f"[pretrain] {where} records no settings (written before they were recorded); {verb} with these"
         )
         return
-    recorded = {**{k: v for k, v in ADDED_SETTINGS.items() if k in settings}, **json.loads(recorded)}
+    recorded = json.loads(recorded)
     if "dagger_batch" not in recorded and not recorded.get("dagger_share") and not settings.get("dagger_share"):
         recorded["dagger_batch"] = settings.get("dagger_batch")  # written before it existed; inert without DAgger
-    changed = differences(recorded, settings)
+    changed = differences(recorded, settings, added=ADDED_SETTINGS)
     if changed:
         raise ConfigError(
             f"{where} was made with other settings than this run's ({changed}); nothing was changed. "
