@@ -106,20 +106,22 @@ def compact_messages(
     return [{"role": "user", "content": content}], [observation["head_rgb"]]
 
 
+# A reasoned answer (:func:`compact_answer`) as the agent's decoded reply reads, whatever spaces the tokenizer put
+# around ``:`` and ``.``: the goal, the sighting clause when there is one, then the plan.
+_REASONED = re.compile(r"\s*goal\s*:\s*(?P<goal>.*?)\s*\.\s*(?:seen\s+at\s+step\s+(?P<seen>\d+)\s*\.\s*)?executable_plan")
+
+
 def stated_goal(text: str) -> str | None:
-    """The goal a reasoned :func:`compact_answer` states (``"explore"``, ``"pick up the red ball"``), read from the
-    agent's decoded reply whatever spaces the tokenizer put around ``:`` and ``.``; None when it states none."""
-    match = re.match(rf"\s*goal\s*:\s*(.*?)\s*\.\s*(?:{_SEEN}\s*)?executable_plan", text)
-    return match.group(1) if match else None
+    """The goal a reasoned :func:`compact_answer` states (``"explore"``, ``"pick up the red ball"``); None when it
+    states none."""
+    match = _REASONED.match(text)
+    return match["goal"] if match else None
 
 
 def stated_sighting(text: str) -> int | None:
     """The step a reasoned :func:`compact_answer` says its goal's object was seen at; None when it says none."""
-    match = re.match(rf"\s*goal\s*:\s*.*?\.\s*{_SEEN}", text)
-    return int(match.group(1)) if match else None
-
-
-_SEEN = r"seen\s+at\s+step\s+(\d+)\s*\."  # the sighting clause of a reasoned answer
+    match = _REASONED.match(text)
+    return int(match["seen"]) if match and match["seen"] is not None else None
 
 
 def compact_answer(action: str, goal: str | None = None, seen: int | None = None) -> str:
