@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import open_dict
 from transformers import AutoModelForImageTextToText, AutoProcessor
 
 from memctrl.agent import agent_backbone_kwargs, data, pretrain
@@ -115,6 +116,35 @@ def test_memory_policies_choose_the_contexts_a_chunk_is_drawn_from():
     assert steps(toy_config()) == steps(toy_config(memory_policies=None))
     with pytest.raises(ValueError, match=r"'always'.*valid policies are \['complete', 'none', 'random', 'rule'\]"):
         pretrain(toy_config(memory_policies=["complete", "always"]), Path("unused"), seed=0, progress=False)
+
+
+def test_memory_goal_repeat_draws_the_steps_whose_goal_only_the_memory_shows_that_many_times():
+    """``pretrain.memory_goal_repeat``: a chunk holds each demonstration whose goal's object was seen before but
+    is not in view (``from_memory``) that many times in a row and every other one once; 1 draws the chunk as
+    before the key existed; anything but a whole number >= 1 stops with what is valid."""
+    envs = {subset: BabyAIEBEnv(subset, split="train", render=False) for subset in SUBSETS}
+    rows = lambda cfg: [row for batch in data.draw_chunk(cfg, envs, 0, 0) for row in batch]  # noqa: E731
+    chunk = {"memory_policies": ["complete"], "horizons": [8], "steps_per_chunk": 30}  # 240 rows
+    plain = rows(toy_config(**chunk))
+    older = toy_config(**chunk)
+    with open_dict(older):
+        del older["memory_goal_repeat"]  # a config written before the key
+    signature = lambda rs: [(r.observation["env_step"], r.action, len(r.context)) for r in rs]  # noqa: E731
+    assert signature(rows(older)) == signature(plain)
+    demos = demonstrations(BabyAIEBEnv("long_horizon", split="train", render=False), 2, policy="complete",
+                           rate=1.0, horizon=4, action_noise=0.0, rng=np.random.default_rng(0))  # fmt: skip
+    memory = [demo for demo in demos if demo.from_memory]
+    assert memory and all(demo.seen < demo.observation["env_step"] for demo in memory)
+    tripled = data.repeated(demos, 3)
+    assert len(tripled) == len(demos) + 2 * len(memory)
+    assert [d for d in tripled if not d.from_memory] == [d for d in demos if not d.from_memory]
+    assert all(tripled.count(demo) == 3 for demo in memory) and data.repeated(demos, 1) is demos
+    share = lambda rs: sum(r.from_memory for r in rs) / len(rs)  # noqa: E731
+    repeated = rows(toy_config(**chunk, memory_goal_repeat=4))
+    assert len(repeated) == len(plain) and share(repeated) > share(plain) > 0
+    for bad in (0, 1.5, True, "2"):
+        with pytest.raises(ValueError, match=r"memory_goal_repeat=.* must be a whole number >= 1"):
+            pretrain(toy_config(memory_goal_repeat=bad), Path("unused"), seed=0, progress=False)
 
 
 def test_with_an_actor_the_agent_plays_and_the_teacher_only_labels():
@@ -304,18 +334,21 @@ def test_a_checkpoint_from_before_dagger_batch_resumes_without_dagger_and_stops_
         _check_settings(json.dumps({**old, "dagger_share": 0.5}), {**settings, "dagger_share": 0.5}, tmp_path, "resumed")
 
 
-def test_a_checkpoint_from_before_sighting_resumes_as_sighting_false_and_stops_for_true(toy_run, tmp_path):
-    """``pretrain.sighting`` came after the shipped pieces were recorded: a record without it had no sighting."""
-    from memctrl.agent.pretrain import _check_settings
+def test_a_checkpoint_from_before_an_added_setting_resumes_with_its_old_value_and_stops_for_another(toy_run, tmp_path):
+    """``pretrain.sighting`` and ``pretrain.memory_goal_repeat`` came after the shipped pieces were recorded: a
+    record without one had its old value (``ADDED_SETTINGS``: no sighting, each demonstration once)."""
+    from memctrl.agent.pretrain import ADDED_SETTINGS, _check_settings
     from memctrl.errors import ConfigError
 
     state = torch.load(toy_run / WORK_DIR / "checkpoint.pt", weights_only=True)
     settings = json.loads(state["settings"])
-    assert settings["sighting"] is False
-    old = {key: value for key, value in settings.items() if key != "sighting"}  # as recorded before it existed
-    _check_settings(json.dumps(old), settings, tmp_path, "resumed")
-    with pytest.raises(ConfigError, match=r"sighting: False -> True"):
-        _check_settings(json.dumps(old), {**settings, "sighting": True}, tmp_path, "resumed")
+    assert ADDED_SETTINGS == {"sighting": False, "memory_goal_repeat": 1}
+    for key, before, other in (("sighting", False, True), ("memory_goal_repeat", 1, 3)):
+        assert settings[key] == before
+        old = {name: value for name, value in settings.items() if name != key}  # as recorded before it existed
+        _check_settings(json.dumps(old), settings, tmp_path, "resumed")
+        with pytest.raises(ConfigError, match=rf"{key}: {before} -> {other}"):
+            _check_settings(json.dumps(old), {**settings, key: other}, tmp_path, "resumed")
 
 
 def test_the_command_line_states_other_settings_in_one_line_and_exits_2(toy_run):

@@ -37,6 +37,8 @@ memory_policies: [complete, none, random, rule]   # memory policies drawn per ep
                                       # list one twice to draw it twice as often)
 random_rates: [0.25, 0.5, 0.75]       # keep rates of the "random" memory policy, drawn per episode
 action_noise: 0.1                     # chance per step of executing a random action (the label stays the teacher's)
+memory_goal_repeat: 1                 # times each demonstration whose goal only the memory shows is drawn (the goal's
+                                      # object seen before, not in view: teacher.Demonstration.from_memory; 1 = once)
 dagger_share: 0.0                     # DAgger: share of episodes the agent itself plays, the teacher labelling
                                       # (0.0 = plain behaviour cloning)
 dagger_start: 0.5                     # fraction of the budget (steps or time) spent before DAgger episodes begin

@@ -43,10 +43,11 @@ def draw_chunk(
     by context length so a batch pads little, and the batches are shuffled. With an ``actor`` (the agent being
     trained, on a batch of states), each episode is played by it with chance ``cfg.dagger_share`` and labelled by
     the teacher (DAgger); those episodes wait until ``cfg.dagger_batch`` of them are drawn (or the chunk is full)
-    and then play in lockstep, each on its own env and random stream, one batched agent call per step.
+    and then play in lockstep, each on its own env and random stream, one batched agent call per step. Each
+    demonstration whose goal only the memory shows is drawn ``cfg.memory_goal_repeat`` times (:func:`repeated`).
     """
     rng = np.random.default_rng([seed, chunk])
-    policies = memory_policies(cfg)
+    policies, repeat = memory_policies(cfg), memory_goal_repeat(cfg)
     need = cfg.steps_per_chunk * cfg.batch_size
     rows: list[Demonstration] = []
     played: list = []  # teacher_episode generators the actor plays, not started yet
@@ -64,10 +65,10 @@ def draw_chunk(
                 rng=np.random.default_rng(int(rng.integers(2**63))), played=True,
             ))  # fmt: skip
         else:
-            rows += demonstrations(envs[subset], index, policy=policy, rate=rate, horizon=horizon,
-                                   action_noise=cfg.action_noise, rng=rng)  # fmt: skip
+            rows += repeated(demonstrations(envs[subset], index, policy=policy, rate=rate, horizon=horizon,
+                                            action_noise=cfg.action_noise, rng=rng), repeat)  # fmt: skip
         if played and (len(played) >= cfg.dagger_batch or len(rows) >= need):
-            rows += [row for episode in play_episodes(played, actor) for row in episode]
+            rows += repeated([row for episode in play_episodes(played, actor) for row in episode], repeat)
             played = []
     order = rng.permutation(len(rows))[:need]
     order = sorted(order, key=lambda i: len(rows[i].context))
@@ -83,6 +84,24 @@ def memory_policies(cfg: Any) -> list[str]:
     if unknown:
         raise ValueError(f"pretrain.memory_policies has {unknown}; valid policies are {list(MEMORY_POLICIES)}")
     return policies
+
+
+def memory_goal_repeat(cfg: Any) -> int:
+    """``pretrain.memory_goal_repeat`` (1 where a config predates it), checked: a whole number of at least 1."""
+    repeat = cfg.get("memory_goal_repeat", 1)
+    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+        raise ValueError(
+            f"pretrain.memory_goal_repeat={repeat!r} must be a whole number >= 1 (1: each demonstration once)"
+        )
+    return repeat
+
+
+def repeated(rows: list[Demonstration], repeat: int) -> list[Demonstration]:
+    """``rows`` with each one whose goal only the memory shows (``Demonstration.from_memory``) ``repeat`` times in
+    its place: the steps where the agent must read its goal off the memory weigh ``repeat`` times in the loss."""
+    if repeat == 1:
+        return rows
+    return [row for row in rows for _ in range(repeat if row.from_memory else 1)]
 
 
 def train_envs(resolution: int) -> dict[str, BabyAIEBEnv]:

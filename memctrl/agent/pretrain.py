@@ -43,7 +43,7 @@ from memctrl.rundir import differences, flatten
 AGENT_DIR, WORK_DIR = "agent", "pretrain"
 STAGE = "pretrain"
 # Settings added after runs were recorded, each with the one value those runs had (rundir.differences' added).
-ADDED_SETTINGS: dict[str, Any] = {"sighting": False}
+ADDED_SETTINGS: dict[str, Any] = {"sighting": False, "memory_goal_repeat": 1}
 
 
 def is_finished(agent_dir: Path) -> bool:
@@ -89,7 +89,8 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
             f"pretrain.image_size={cfg.image_size} must be 7 * model.patch_size = {7 * cfg.model.patch_size} px "
             f"(one patch per view tile)"
         )
-    data.memory_policies(cfg)  # an unknown policy stops here, before any work
+    data.memory_policies(cfg)  # an unknown policy or a bad repeat stops here, before any work
+    data.memory_goal_repeat(cfg)
     hf_logging.disable_progress_bar()
     torch.set_num_threads(cfg.torch_threads)
     processor_dir, checkpoint = work / "processor", work / "checkpoint.pt"

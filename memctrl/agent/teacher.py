@@ -53,6 +53,12 @@ class Demonstration:
         """:func:`sighting` of this step's goal: where the agent can read the object it needs next."""
         return sighting(self.goal, self.observation, self.context)
 
+    @property
+    def from_memory(self) -> bool:
+        """Whether only the memory shows the object this step's goal needs: it was seen, but not in this view."""
+        seen = self.seen
+        return seen is not None and seen != self.observation["env_step"]
+
 
 def sighting(goal: str | None, observation: dict[str, Any], context: Sequence[MemoryEntry]) -> int | None:
     """The step at which the object ``goal`` acts on next was last seen: the current step when it is in view,
