@@ -8,6 +8,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from transformers import AutoModelForImageTextToText, AutoProcessor
@@ -134,3 +135,42 @@ def test_shipping_a_warm_restart_keeps_the_provenance_of_the_agent_it_started_fr
     assert provenance["parent"]["init_from"] == str(target) and provenance["parent"]["commit"] == "a" * 40
     assert provenance["parent"]["command"] == "first" and provenance["parent"]["parent"] is None
     assert json.loads((target / TRACE).read_text())  # the trace of the agent now there
+
+
+def test_a_warm_restarts_parent_is_read_where_the_run_started_and_a_missing_one_stops(tmp_path):
+    """A relative ``pretrain.init_from`` names the parent as the run saw it: it is resolved against the run's
+    working directory (Hydra's ``hydra.runtime.cwd``), not today's, where ``memctrl/agent/shipped`` may be another
+    agent by now; where no provenance is found there, shipping stops and ships nothing; ``parent`` overrides."""
+    import shutil
+
+    import yaml
+    from omegaconf import OmegaConf
+
+    from memctrl.agent import pretrain
+    from memctrl.agent.shipped import ship
+    from memctrl.errors import ConfigError
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="pretrain_agent", overrides=["pretrain=toy", "pretrain.val_episodes=0",
+                                                                "pretrain.steps=4"])  # fmt: skip
+    first = tmp_path / "first"
+    pretrain(cfg.pretrain, first, seed=0, progress=False)
+    OmegaConf.save(cfg, first / "config.yaml")
+    started = tmp_path / "started_here"
+    ship(first, commit="a" * 40, command="elder", target=started / "agents" / "elder")
+    ship(first, commit="c" * 40, command="other", target=tmp_path / "other")
+    run = tmp_path / "run"  # a warm restart from agents/elder, as the run saw it (its weights do not matter here)
+    shutil.copytree(first, run)
+    cfg.pretrain.init_from = "agents/elder"
+    OmegaConf.save(cfg, run / "config.yaml")
+    target = tmp_path / "shipped"
+    with pytest.raises(ConfigError, match=r"started from 'agents/elder'.*holds no PROVENANCE.json.*--parent DIR"):
+        ship(run, commit="b" * 40, command="run", target=target)  # started elsewhere, and nothing says where
+    assert not target.exists()
+    (run / ".hydra").mkdir()
+    (run / ".hydra" / "hydra.yaml").write_text(yaml.safe_dump({"hydra": {"runtime": {"cwd": str(started)}}}))
+    ship(run, commit="b" * 40, command="run", target=target)
+    parent = json.loads((target / PROVENANCE).read_text())["parent"]
+    assert parent["command"] == "elder" and parent["init_from"] == "agents/elder"
+    ship(run, commit="b" * 40, command="run", target=target, parent=tmp_path / "other")
+    assert json.loads((target / PROVENANCE).read_text())["parent"]["command"] == "other"

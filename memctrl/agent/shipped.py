@@ -26,7 +26,7 @@ from typing import Any
 import torch
 
 from memctrl.checkpoint import atomic_write_text, load_checkpoint
-from memctrl.errors import ConfigError
+from memctrl.errors import ConfigError, MemCtrlError
 
 SHIPPED_DIR = Path(__file__).resolve().parent / "shipped"
 PROVENANCE, TRACE = "PROVENANCE.json", "trace.json"
@@ -92,8 +92,14 @@ def _play(backbone: Any, options: dict[str, Any], episodes: int, steps: int, tra
 
 
 def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = None,
-         load_log: Path | None = None, load_note: str = LOAD_NOTE, target: Path = SHIPPED_DIR) -> Path:  # fmt: skip
-    """Copy the finished agent of the pretraining run ``run_dir`` to ``target`` with its provenance and trace."""
+         load_log: Path | None = None, load_note: str = LOAD_NOTE, target: Path = SHIPPED_DIR,
+         parent: Path | None = None) -> Path:  # fmt: skip
+    """Copy the finished agent of the pretraining run ``run_dir`` to ``target`` with its provenance and trace.
+
+    A warm restart's ``parent`` is the provenance of the agent it started from: ``parent``'s ``PROVENANCE.json``
+    when given, else that of ``pretrain.init_from`` as the run saw it (a relative path resolved against the
+    run's working directory, which Hydra records). A warm restart whose parent has no provenance there stops:
+    ``memctrl/agent/shipped`` read from elsewhere may be another agent by now."""
     from memctrl.agent.pretrain import AGENT_DIR, WORK_DIR, is_finished
 
     run_dir = Path(run_dir)
@@ -105,8 +111,8 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
     # A warm restart (pretrain.init_from) keeps the provenance of the agent it started from: read it before the
     # target, which may be that agent, is replaced.
     init_from = (_config(run_dir).get("pretrain") or {}).get("init_from")
-    parent_file = Path(init_from) / PROVENANCE if init_from else None
-    parent = json.loads(parent_file.read_text()) if parent_file is not None and parent_file.is_file() else None
+    parent_file = _parent_dir(run_dir, init_from, parent)
+    parent_provenance = None if parent_file is None else json.loads((parent_file / PROVENANCE).read_text())
     losses = list(state["losses"])
     every = max(1, len(losses) // 100)
     curve = [{"step": s + every, "answer_loss": round(sum(losses[s : s + every]) / every, 4)}
@@ -128,13 +134,40 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
         "val": val or [],
         "versions": {name: _version(name) for name in ("torch", "transformers", "tokenizers", "memctrl")},
         # The agent this one was trained from (pretrain.init_from) and its whole provenance; None from scratch.
-        "parent": None if parent is None else {"init_from": init_from, **parent},
+        "parent": None if parent_provenance is None else {"init_from": init_from, **parent_provenance},
     }
     atomic_write_text(staging / PROVENANCE, json.dumps(provenance, indent=1))
     atomic_write_text(staging / TRACE, json.dumps(play_trace(staging), indent=1))
     shutil.rmtree(target, ignore_errors=True)
     os.replace(staging, target)
     return target
+
+
+def _parent_dir(run_dir: Path, init_from: str | None, parent: Path | None) -> Path | None:
+    """The directory whose ``PROVENANCE.json`` is the run's parent (:func:`ship`); ``None`` from scratch."""
+    if parent is None and not init_from:
+        return None
+    where = Path(parent) if parent is not None else Path(init_from)
+    if parent is None and not where.is_absolute():
+        where = _run_cwd(run_dir) / where
+    if not (where / PROVENANCE).is_file():
+        raise ConfigError(
+            f"the run {run_dir} started from {init_from!r}, but {where} holds no {PROVENANCE}; nothing was shipped. "
+            f"Pass --parent DIR, the directory of the agent it started from with its {PROVENANCE}"
+        )
+    return where
+
+
+def _run_cwd(run_dir: Path) -> Path:
+    """The working directory a Hydra run was started in (``.hydra/hydra.yaml``'s ``hydra.runtime.cwd``), else this one."""
+    import yaml
+
+    hydra = run_dir / ".hydra" / "hydra.yaml"
+    if hydra.is_file():
+        cwd = ((yaml.safe_load(hydra.read_text()) or {}).get("hydra") or {}).get("runtime", {}).get("cwd")
+        if cwd:
+            return Path(cwd)
+    return Path.cwd()
 
 
 def _config(run_dir: Path) -> dict[str, Any]:
@@ -189,11 +222,16 @@ def main() -> None:
     parser.add_argument("--load", type=Path, help="the load log sampled while it trained")
     parser.add_argument("--load-note", default=LOAD_NOTE, help="what else ran while it trained")
     parser.add_argument("--target", type=Path, default=SHIPPED_DIR)
+    parser.add_argument("--parent", type=Path, help="the agent it started from, with its PROVENANCE.json "
+                        "(default: the run's pretrain.init_from, resolved where the run was started)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     val = [json.loads(line) for line in args.val.read_text().splitlines() if line.strip()] if args.val else None
-    print(ship(args.run, commit=args.commit, command=args.command, val=val, load_log=args.load,
-               load_note=args.load_note, target=args.target))  # fmt: skip
+    try:
+        print(ship(args.run, commit=args.commit, command=args.command, val=val, load_log=args.load,
+                   load_note=args.load_note, target=args.target, parent=args.parent))  # fmt: skip
+    except MemCtrlError as err:
+        parser.exit(2, f"error: {err}\n")
 
 
 if __name__ == "__main__":
