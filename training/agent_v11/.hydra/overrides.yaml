@@ -1,0 +1,10 @@
+- pretrain=sighting
+- output_dir=training/agent_v11
+- seed=12
+- pretrain.lr=3.0e-5
+- pretrain.min_lr=3.0e-6
+- pretrain.time_limit_min=90
+- pretrain.dagger_share=0.5
+- pretrain.dagger_start=0.0
+- pretrain.steps_per_chunk=100
+- progress=false
