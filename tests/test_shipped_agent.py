@@ -158,6 +158,10 @@ def test_a_warm_restarts_parent_is_read_where_the_run_started_and_a_missing_one_
     OmegaConf.save(cfg, first / "config.yaml")
     started = tmp_path / "started_here"
     ship(first, commit="a" * 40, command="elder", target=started / "agents" / "elder")
+    with pytest.raises(ConfigError, match=r"--parent .* started from scratch .*nothing was shipped"):
+        ship(first, commit="a" * 40, command="elder", target=tmp_path / "claimed",
+             parent=started / "agents" / "elder")
+    assert not (tmp_path / "claimed").exists()
     ship(first, commit="c" * 40, command="other", target=tmp_path / "other")
     run = tmp_path / "run"  # a warm restart from agents/elder, as the run saw it (its weights do not matter here)
     shutil.copytree(first, run)

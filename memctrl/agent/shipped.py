@@ -145,7 +145,12 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
 
 def _parent_dir(run_dir: Path, init_from: str | None, parent: Path | None) -> Path | None:
     """The directory whose ``PROVENANCE.json`` is the run's parent (:func:`ship`); ``None`` from scratch."""
-    if parent is None and not init_from:
+    if not init_from:
+        if parent is not None:
+            raise ConfigError(
+                f"--parent {parent} was given, but the run {run_dir} started from scratch (no pretrain.init_from); "
+                f"nothing was shipped. Leave --parent out for a run trained from scratch"
+            )
         return None
     where = Path(parent) if parent is not None else Path(init_from)
     if parent is None and not where.is_absolute():
