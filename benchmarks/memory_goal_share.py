@@ -34,7 +34,7 @@ def main() -> None:
     envs = {subset: BabyAIEBEnv(subset, split="train", render=False) for subset in SUBSETS}
     rows = [row for chunk in range(args.chunks) for batch in data.draw_chunk(cfg, envs, args.seed, chunk) for row in batch]
     memory = sum(row.from_memory for row in rows)
-    in_view = sum(row.seen is not None and not row.from_memory for row in rows)
+    in_view = sum(row.seen == row.observation["env_step"] for row in rows)
     print(f"recipe: memory_policies={list(cfg.memory_policies)} horizons={list(cfg.horizons)} "
           f"memory_goal_repeat={cfg.memory_goal_repeat}; {len(rows)} rows from {args.chunks} chunks")  # fmt: skip
     print(f"in_view_share: {in_view / len(rows):.3f}")
