@@ -178,3 +178,52 @@ def test_a_warm_restarts_parent_is_read_where_the_run_started_and_a_missing_one_
     assert parent["command"] == "elder" and parent["init_from"] == "agents/elder"
     ship(run, commit="b" * 40, command="run", target=target, parent=tmp_path / "other")
     assert json.loads((target / PROVENANCE).read_text())["parent"]["command"] == "other"
+
+
+def test_an_unfinished_runs_resume_state_gets_its_provenance_and_a_finished_run_is_shipped_instead(tmp_path):
+    """``record_resume_state`` (``--resume-state``) writes the fields of a shipped agent's provenance beside the
+    checkpoint of an unfinished run, read off the checkpoint and the run's config, marked unfinished; it refuses a
+    finished run (ship that) and a directory without a checkpoint, and resolves the parent as ``ship`` does."""
+    import shutil
+
+    import yaml
+    from omegaconf import OmegaConf
+
+    from memctrl.agent import pretrain
+    from memctrl.agent.pretrain import AGENT_DIR, WORK_DIR
+    from memctrl.agent.shipped import record_resume_state, ship
+    from memctrl.errors import ConfigError
+
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="pretrain_agent", overrides=["pretrain=toy", "pretrain.val_episodes=0",
+                                                                "pretrain.steps=4", "seed=3"])  # fmt: skip
+    finished = tmp_path / "finished"
+    pretrain(cfg.pretrain, finished, seed=3, progress=False)
+    OmegaConf.save(cfg, finished / "config.yaml")
+    with pytest.raises(ConfigError, match="finished run: ship it"):
+        record_resume_state(finished, commit="a" * 40, command="x")
+    with pytest.raises(ConfigError, match="holds no resume state"):
+        record_resume_state(tmp_path / "nothing", commit="a" * 40, command="x")
+    started = tmp_path / "cwd"
+    ship(finished, commit="a" * 40, command="elder", target=started / "elder")
+    run = tmp_path / "run"  # a warm restart from elder, stopped before it finished: a checkpoint and no agent
+    shutil.copytree(finished, run)
+    shutil.rmtree(run / AGENT_DIR)
+    cfg.pretrain.init_from = "elder"
+    OmegaConf.save(cfg, run / "config.yaml")
+    with pytest.raises(ConfigError, match="holds no PROVENANCE.json"):
+        record_resume_state(run, commit="b" * 40, command="resume me")  # where it started is not recorded
+    (run / ".hydra").mkdir()
+    (run / ".hydra" / "hydra.yaml").write_text(yaml.safe_dump({"hydra": {"runtime": {"cwd": str(started)}}}))
+    load = tmp_path / "load.log"
+    load.write_text("12:00 1.50 1.2 1.1\n12:05 2.50 2.0 1.9\n")
+    out = record_resume_state(run, commit="b" * 40, command="resume me", load_log=load, load_note="a table ran")
+    assert out == run / WORK_DIR / PROVENANCE
+    provenance = json.loads(out.read_text())
+    state = torch.load(run / WORK_DIR / "checkpoint.pt", weights_only=False)
+    assert set(PROVENANCE_FIELDS) <= set(provenance) and provenance["status"].startswith("unfinished")
+    assert provenance["steps"] == int(state["step"]) == 4 and provenance["seed"] == 3 and provenance["val"] == []
+    assert provenance["wall_time_min"] == round(float(state["elapsed"]) / 60, 1)
+    assert provenance["load"]["mean"] == 2.0 and provenance["load"]["note"].endswith("a table ran")
+    assert provenance["parent"]["init_from"] == "elder" and provenance["parent"]["command"] == "elder"
+    assert not (run / AGENT_DIR).exists()  # nothing shipped, nothing made to look finished

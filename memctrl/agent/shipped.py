@@ -11,7 +11,8 @@
   play differently fails a test (``tests/test_shipped_agent.py``).
 
 ``python -m memctrl.agent.shipped --run D --commit C --command "..." [--val val.jsonl] [--load load.log]`` ships the
-agent of a finished ``memctrl.pretrain_agent`` run ``D``.
+agent of a finished ``memctrl.pretrain_agent`` run ``D``; with ``--resume-state`` it writes the provenance of an
+unfinished one beside its checkpoint instead, so a resume state kept between sessions says what it is.
 """
 
 from __future__ import annotations
@@ -113,34 +114,77 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
     init_from = (_config(run_dir).get("pretrain") or {}).get("init_from")
     parent_file = _parent_dir(run_dir, init_from, parent)
     parent_provenance = None if parent_file is None else json.loads((parent_file / PROVENANCE).read_text())
-    losses = list(state["losses"])
-    every = max(1, len(losses) // 100)
-    curve = [{"step": s + every, "answer_loss": round(sum(losses[s : s + every]) / every, 4)}
-             for s in range(0, len(losses) - every + 1, every)]  # fmt: skip
     staging = target.with_name(f".{target.name}.tmp")
     shutil.rmtree(staging, ignore_errors=True)
     shutil.copytree(agent, staging)
-    provenance = {
-        "commit": commit,
-        "command": command,
-        "config": _config(run_dir),
-        "seed": _config(run_dir).get("seed", 0),
-        "steps": summary["steps"],
-        "wall_time_min": round(summary["seconds"] / 60, 1),
-        "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                    "torch_threads": summary.get("torch_threads", 1), "platform": platform.platform()},  # fmt: skip
-        "load": _load(load_log, load_note),
-        "learning_curve": {"answer_loss": curve, "val_success_complete_h8": summary.get("val_history", [])},
-        "val": val or [],
-        "versions": {name: _version(name) for name in ("torch", "transformers", "tokenizers", "memctrl")},
-        # The agent this one was trained from (pretrain.init_from) and its whole provenance; None from scratch.
-        "parent": None if parent_provenance is None else {"init_from": init_from, **parent_provenance},
-    }
+    provenance = _provenance(run_dir, commit=commit, command=command, steps=summary["steps"],
+                             seconds=summary["seconds"], threads=summary.get("torch_threads", 1),
+                             losses=list(state["losses"]), val_history=summary.get("val_history", []),
+                             load=_load(load_log, load_note), val=val or [], init_from=init_from,
+                             parent=parent_provenance)  # fmt: skip
     atomic_write_text(staging / PROVENANCE, json.dumps(provenance, indent=1))
     atomic_write_text(staging / TRACE, json.dumps(play_trace(staging), indent=1))
     shutil.rmtree(target, ignore_errors=True)
     os.replace(staging, target)
     return target
+
+
+def _provenance(run_dir: Path, *, commit: str, command: str, steps: int, seconds: float, threads: int,
+                losses: list[float], val_history: list, load: dict, val: list, init_from: str | None,
+                parent: dict | None) -> dict[str, Any]:  # fmt: skip
+    """The provenance record of the pretraining run ``run_dir`` (:data:`PROVENANCE_FIELDS`)."""
+    every = max(1, len(losses) // 100)
+    curve = [{"step": s + every, "answer_loss": round(sum(losses[s : s + every]) / every, 4)}
+             for s in range(0, len(losses) - every + 1, every)]  # fmt: skip
+    config = _config(run_dir)
+    return {
+        "commit": commit,
+        "command": command,
+        "config": config,
+        "seed": config.get("seed", 0),
+        "steps": steps,
+        "wall_time_min": round(seconds / 60, 1),
+        "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                    "torch_threads": threads, "platform": platform.platform()},  # fmt: skip
+        "load": load,
+        "learning_curve": {"answer_loss": curve, "val_success_complete_h8": val_history},
+        "val": val,
+        "versions": {name: _version(name) for name in ("torch", "transformers", "tokenizers", "memctrl")},
+        # The agent this one was trained from (pretrain.init_from) and its whole provenance; None from scratch.
+        "parent": None if parent is None else {"init_from": init_from, **parent},
+    }
+
+
+def record_resume_state(run_dir: Path, *, commit: str, command: str, load_log: Path | None = None,
+                        load_note: str = LOAD_NOTE, parent: Path | None = None) -> Path:  # fmt: skip
+    """Write ``PROVENANCE.json`` beside the checkpoint of the *unfinished* pretraining run ``run_dir``, so a resume
+    state kept between sessions says what it is: the same fields as a shipped agent's, read off the checkpoint
+    (steps, minutes so far, the answer-loss curve, the in-run val) and the run's Hydra config, with
+    ``status: unfinished`` and no val record. A finished run is shipped (:func:`ship`), not recorded here."""
+    from memctrl.agent.pretrain import AGENT_DIR, WORK_DIR, is_finished
+
+    run_dir = Path(run_dir)
+    checkpoint = run_dir / WORK_DIR / "checkpoint.pt"
+    if is_finished(run_dir / AGENT_DIR):
+        raise ConfigError(f"{run_dir} is a finished run: ship it (python -m memctrl.agent.shipped --run {run_dir} "
+                          f"--commit C --command ...) rather than recording a resume state")  # fmt: skip
+    if not checkpoint.is_file():
+        raise ConfigError(f"{checkpoint} does not exist: {run_dir} holds no resume state to record")
+    state = load_checkpoint(checkpoint, "pretrain")
+    init_from = (_config(run_dir).get("pretrain") or {}).get("init_from")
+    parent_file = _parent_dir(run_dir, init_from, parent)
+    history = state["history"]
+    provenance = {
+        "status": "unfinished: a resume state, not a shipped agent; resume it with its command",
+        **_provenance(run_dir, commit=commit, command=command, steps=int(state["step"]),
+                      seconds=float(state["elapsed"]), threads=1, losses=list(state["losses"]),
+                      val_history=json.loads(history) if isinstance(history, str) else history,
+                      load=_load(load_log, load_note), val=[], init_from=init_from,
+                      parent=None if parent_file is None else json.loads((parent_file / PROVENANCE).read_text())),
+    }  # fmt: skip
+    out = checkpoint.with_name(PROVENANCE)
+    atomic_write_text(out, json.dumps(provenance, indent=1))
+    return out
 
 
 def _parent_dir(run_dir: Path, init_from: str | None, parent: Path | None) -> Path | None:
@@ -229,10 +273,18 @@ def main() -> None:
     parser.add_argument("--target", type=Path, default=SHIPPED_DIR)
     parser.add_argument("--parent", type=Path, help="the agent it started from, with its PROVENANCE.json "
                         "(default: the run's pretrain.init_from, resolved where the run was started)")
+    parser.add_argument("--resume-state", action="store_true", help="D is unfinished: write its provenance beside "
+                        "its checkpoint (D/pretrain/PROVENANCE.json) to keep it between sessions; ships nothing")
     args = parser.parse_args()
     torch.set_num_threads(1)
     val = [json.loads(line) for line in args.val.read_text().splitlines() if line.strip()] if args.val else None
     try:
+        if args.resume_state:
+            if val is not None:
+                parser.error("--val is for a finished agent; a resume state carries only its in-run val")
+            print(record_resume_state(args.run, commit=args.commit, command=args.command, load_log=args.load,
+                                      load_note=args.load_note, parent=args.parent))  # fmt: skip
+            return
         print(ship(args.run, commit=args.commit, command=args.command, val=val, load_log=args.load,
                    load_note=args.load_note, target=args.target, parent=args.parent))  # fmt: skip
     except MemCtrlError as err:
