@@ -295,6 +295,44 @@ def test_a_killed_run_resumes_at_its_checkpoint_step(toy_run, tmp_path, monkeypa
         torch.testing.assert_close(resumed["model"][name], tensor, rtol=1e-4, atol=1e-5)
 
 
+def test_a_resumed_dagger_run_records_where_dagger_began_in_its_first_part(tmp_path, monkeypatch):
+    """``dagger_from_step`` and ``resumed_at_steps`` cover every part of a resumed run: a run killed after DAgger
+    began and resumed records the step DAgger began before the kill (it once recorded the resume step); a checkpoint
+    from before the record says the steps before it are unknown rather than claiming a later start."""
+    from memctrl.checkpoint import save_checkpoint
+
+    cfg = toy_config(steps=TOY_STEPS, dagger_share=1.0, dagger_start=0.0)
+    pretrain(cfg, tmp_path / "straight", seed=0, progress=False)
+    straight = json.loads((tmp_path / "straight" / AGENT_DIR / SUMMARY).read_text())
+    assert straight["dagger_from_step"] == 0 and straight["resumed_at_steps"] == []
+    encode, calls = data.encode, {"n": 0}
+
+    def dies_after_eight_steps(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 8:
+            raise KeyboardInterrupt
+        return encode(*args, **kwargs)
+
+    for name in ("killed", "old"):
+        calls["n"] = 0
+        monkeypatch.setattr(data, "encode", dies_after_eight_steps)
+        with pytest.raises(KeyboardInterrupt):
+            pretrain(cfg, tmp_path / name, seed=0, progress=False)
+        monkeypatch.setattr(data, "encode", encode)
+        if name == "old":  # a checkpoint written before the record existed
+            checkpoint = tmp_path / name / WORK_DIR / "checkpoint.pt"
+            state = torch.load(checkpoint, weights_only=True)
+            del state["record"]
+            save_checkpoint(checkpoint, state)
+        pretrain(cfg, tmp_path / name, seed=0, progress=False)
+    killed = json.loads((tmp_path / "killed" / AGENT_DIR / SUMMARY).read_text())
+    assert killed["dagger_from_step"] == 0 and killed["resumed_at_steps"] == [8]
+    assert "dagger_unrecorded_before_step" not in killed
+    old = json.loads((tmp_path / "old" / AGENT_DIR / SUMMARY).read_text())
+    assert old["dagger_unrecorded_before_step"] == 8 and old["resumed_at_steps"] == [8]
+    assert old["dagger_from_step"] == 8  # the first DAgger step it saw, flagged as counting only steps 8 on
+
+
 def test_a_finished_agent_is_reused_not_retrained(toy_run, monkeypatch, capsys):
     weights = toy_run / AGENT_DIR / "model.safetensors"
     before = weights.stat().st_mtime_ns

@@ -116,6 +116,10 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay
     )
     step, losses, elapsed, history = 0, [], 0.0, []
+    # What a resumed run must not forget about its earlier parts: where DAgger began, and where it resumed.
+    # A checkpoint from before this record leaves the first DAgger step of its steps unknown (None).
+    record: dict[str, Any] = {"dagger_from": None, "resumed_at": []}
+    unrecorded_before = None
     if checkpoint.is_file():
         state = load_checkpoint(checkpoint, STAGE)
         _check_settings(state.get("settings"), settings, checkpoint, "resumed")
@@ -123,12 +127,17 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         optimizer.load_state_dict(state["optimizer"])
         step, losses, elapsed = int(state["step"]), list(state["losses"]), float(state["elapsed"])
         history = json.loads(state["history"])
+        if "record" in state:
+            record = json.loads(state["record"])
+        else:
+            unrecorded_before = step
+        record["resumed_at"].append(step)
         print(f"[pretrain] resuming at step {step} of {cfg.steps} from {checkpoint}")
     print(
         f"[pretrain] agent: {parameter_count(model) / 1e6:.2f} M parameters, vocabulary {len(processor.tokenizer)}"
     )
     envs = data.train_envs(cfg.image_size)
-    start, chunk_index, chunk, dagger_from = time.perf_counter() - elapsed, -1, [], None
+    start, chunk_index, chunk = time.perf_counter() - elapsed, -1, []
     limit = 60 * cfg.time_limit_min if cfg.time_limit_min else math.inf  # s
     by_clock = math.isfinite(limit)
     # One display for the stage: under a clock budget it counts the budget's seconds (steps is only a ceiling).
@@ -146,7 +155,8 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
             actor = None
             if cfg.dagger_share and budget_used >= cfg.dagger_start:
                 actor = _actor(model, processor, cfg, work)
-                dagger_from = step if dagger_from is None else dagger_from
+                if record["dagger_from"] is None:
+                    record["dagger_from"] = step
             chunk = data.draw_chunk(cfg, envs, seed, chunk_index, actor)
             model.train()
         batch = data.encode(processor, chunk[step % cfg.steps_per_chunk], cfg)
@@ -166,13 +176,13 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
             model.train()
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             _checkpoint(
-                checkpoint, model, optimizer, step, losses, time.perf_counter() - start, history, settings
+                checkpoint, model, optimizer, step, losses, time.perf_counter() - start, history, settings, record
             )
     if by_clock and step < cfg.steps:  # the clock ended it: the budget is spent
         bar.update(bar.total - bar.done, note=f"step {step}")
     bar.close()
     seconds = time.perf_counter() - start
-    _checkpoint(checkpoint, model, optimizer, step, losses, seconds, history, settings)
+    _checkpoint(checkpoint, model, optimizer, step, losses, seconds, history, settings, record)
     final = _validate(model, processor, cfg, work, step, seed) if cfg.val_episodes else {}
     summary = {
         "steps": step,
@@ -184,12 +194,16 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         "val_success_complete_h8": final,
         "val_history": history,
         "reasoning": bool(getattr(cfg, "reasoning", False)),  # its answer states the teacher's goal first
-        "dagger_from_step": dagger_from,  # the first step whose chunk the agent played (None: no DAgger this run)
+        # The first step whose chunk the agent played, over every part of a resumed run (None: no DAgger).
+        "dagger_from_step": record["dagger_from"],
+        "resumed_at_steps": record["resumed_at"],
         "backbone": agent_backbone_kwargs(cfg),
         "init_from": str(start_from) if start_from is not None else None,
         "torch_threads": cfg.torch_threads,
         "settings": json.dumps(settings, sort_keys=True),  # what _check_settings compares on reuse
     }
+    if unrecorded_before is not None:
+        summary["dagger_unrecorded_before_step"] = unrecorded_before  # dagger_from_step counts only the steps after
     staging = output_dir / f".{AGENT_DIR}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
     _save_dir(model, staging)
@@ -271,7 +285,7 @@ def _check_settings(recorded: str | None, settings: dict[str, Any], where: Path,
 
 
 def _checkpoint(
-    path: Path, model, optimizer, step: int, losses: list[float], elapsed: float, history, settings
+    path: Path, model, optimizer, step: int, losses: list[float], elapsed: float, history, settings, record
 ) -> None:
     state = {
         "step": step,
@@ -281,6 +295,7 @@ def _checkpoint(
         "elapsed": elapsed,
         "history": json.dumps(history),
         "settings": json.dumps(settings, sort_keys=True),
+        "record": json.dumps(record),
     }
     save_checkpoint(path, state)
 
