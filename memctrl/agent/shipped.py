@@ -260,11 +260,13 @@ def _version(name: str) -> str | None:
 
 
 def main() -> None:
-    """``python -m memctrl.agent.shipped --run D --commit C --command "..."``: ship D's agent."""
+    """``python -m memctrl.agent.shipped --run D --commit C --command "..."``: ship D's agent (``--resume-state``: record
+    the provenance of D's unfinished state instead)."""
     import argparse
 
     parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("--run", required=True, type=Path, help="a finished memctrl.pretrain_agent output_dir")
+    parser.add_argument("--run", required=True, type=Path, help="a finished memctrl.pretrain_agent output_dir "
+                        "(an unfinished one with --resume-state)")
     parser.add_argument("--commit", required=True, help="the commit of the code that trained it")
     parser.add_argument("--command", required=True, help="the command that trained it")
     parser.add_argument("--val", type=Path, help="JSON lines of memctrl.agent.play on the val split")
