@@ -224,6 +224,7 @@ def test_an_unfinished_runs_resume_state_gets_its_provenance_and_a_finished_run_
     assert set(PROVENANCE_FIELDS) <= set(provenance) and provenance["status"].startswith("unfinished")
     assert provenance["steps"] == int(state["step"]) == 4 and provenance["seed"] == 3 and provenance["val"] == []
     assert provenance["wall_time_min"] == round(float(state["elapsed"]) / 60, 1)
+    assert provenance["machine"]["torch_threads"] == cfg.pretrain.torch_threads  # as the run was configured
     assert provenance["load"]["mean"] == 2.0 and provenance["load"]["note"].endswith("a table ran")
     assert provenance["parent"]["init_from"] == "elder" and provenance["parent"]["command"] == "elder"
     assert not (run / AGENT_DIR).exists()  # nothing shipped, nothing made to look finished

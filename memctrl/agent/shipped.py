@@ -111,17 +111,15 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
     state = load_checkpoint(run_dir / WORK_DIR / "checkpoint.pt", "pretrain")
     # A warm restart (pretrain.init_from) keeps the provenance of the agent it started from: read it before the
     # target, which may be that agent, is replaced.
-    init_from = (_config(run_dir).get("pretrain") or {}).get("init_from")
-    parent_file = _parent_dir(run_dir, init_from, parent)
-    parent_provenance = None if parent_file is None else json.loads((parent_file / PROVENANCE).read_text())
+    config = _config(run_dir)
+    parent_provenance = _parent_provenance(run_dir, config, parent)
     staging = target.with_name(f".{target.name}.tmp")
     shutil.rmtree(staging, ignore_errors=True)
     shutil.copytree(agent, staging)
-    provenance = _provenance(run_dir, commit=commit, command=command, steps=summary["steps"],
+    provenance = _provenance(config, commit=commit, command=command, steps=summary["steps"],
                              seconds=summary["seconds"], threads=summary.get("torch_threads", 1),
                              losses=list(state["losses"]), val_history=summary.get("val_history", []),
-                             load=_load(load_log, load_note), val=val or [], init_from=init_from,
-                             parent=parent_provenance)  # fmt: skip
+                             load=_load(load_log, load_note), val=val or [], parent=parent_provenance)  # fmt: skip
     atomic_write_text(staging / PROVENANCE, json.dumps(provenance, indent=1))
     atomic_write_text(staging / TRACE, json.dumps(play_trace(staging), indent=1))
     shutil.rmtree(target, ignore_errors=True)
@@ -129,14 +127,14 @@ def ship(run_dir: Path, *, commit: str, command: str, val: list[dict] | None = N
     return target
 
 
-def _provenance(run_dir: Path, *, commit: str, command: str, steps: int, seconds: float, threads: int,
-                losses: list[float], val_history: list, load: dict, val: list, init_from: str | None,
+def _provenance(config: dict[str, Any], *, commit: str, command: str, steps: int, seconds: float, threads: int,
+                losses: list[float], val_history: list, load: dict, val: list,
                 parent: dict | None) -> dict[str, Any]:  # fmt: skip
-    """The provenance record of the pretraining run ``run_dir`` (:data:`PROVENANCE_FIELDS`)."""
+    """The provenance record of a pretraining run with the resolved ``config`` (:data:`PROVENANCE_FIELDS`);
+    ``parent``: :func:`_parent_provenance`."""
     every = max(1, len(losses) // 100)
     curve = [{"step": s + every, "answer_loss": round(sum(losses[s : s + every]) / every, 4)}
              for s in range(0, len(losses) - every + 1, every)]  # fmt: skip
-    config = _config(run_dir)
     return {
         "commit": commit,
         "command": command,
@@ -151,8 +149,16 @@ def _provenance(run_dir: Path, *, commit: str, command: str, steps: int, seconds
         "val": val,
         "versions": {name: _version(name) for name in ("torch", "transformers", "tokenizers", "memctrl")},
         # The agent this one was trained from (pretrain.init_from) and its whole provenance; None from scratch.
-        "parent": None if parent is None else {"init_from": init_from, **parent},
+        "parent": parent,
     }
+
+
+def _parent_provenance(run_dir: Path, config: dict[str, Any], parent: Path | None) -> dict[str, Any] | None:
+    """``{"init_from": ..., **its PROVENANCE.json}`` of the agent the run started from (:func:`_parent_dir`);
+    ``None`` from scratch."""
+    init_from = (config.get("pretrain") or {}).get("init_from")
+    where = _parent_dir(run_dir, init_from, parent)
+    return None if where is None else {"init_from": init_from, **json.loads((where / PROVENANCE).read_text())}
 
 
 def record_resume_state(run_dir: Path, *, commit: str, command: str, load_log: Path | None = None,
@@ -171,16 +177,13 @@ def record_resume_state(run_dir: Path, *, commit: str, command: str, load_log: P
     if not checkpoint.is_file():
         raise ConfigError(f"{checkpoint} does not exist: {run_dir} holds no resume state to record")
     state = load_checkpoint(checkpoint, "pretrain")
-    init_from = (_config(run_dir).get("pretrain") or {}).get("init_from")
-    parent_file = _parent_dir(run_dir, init_from, parent)
-    history = state["history"]
+    config = _config(run_dir)
     provenance = {
         "status": "unfinished: a resume state, not a shipped agent; resume it with its command",
-        **_provenance(run_dir, commit=commit, command=command, steps=int(state["step"]),
-                      seconds=float(state["elapsed"]), threads=1, losses=list(state["losses"]),
-                      val_history=json.loads(history) if isinstance(history, str) else history,
-                      load=_load(load_log, load_note), val=[], init_from=init_from,
-                      parent=None if parent_file is None else json.loads((parent_file / PROVENANCE).read_text())),
+        **_provenance(config, commit=commit, command=command, steps=int(state["step"]),
+                      seconds=float(state["elapsed"]), threads=(config.get("pretrain") or {}).get("torch_threads", 1),
+                      losses=list(state["losses"]), val_history=json.loads(state["history"]),
+                      load=_load(load_log, load_note), val=[], parent=_parent_provenance(run_dir, config, parent)),
     }  # fmt: skip
     out = checkpoint.with_name(PROVENANCE)
     atomic_write_text(out, json.dumps(provenance, indent=1))
