@@ -331,6 +331,9 @@ def test_a_resumed_dagger_run_records_where_dagger_began_in_its_first_part(tmp_p
     old = json.loads((tmp_path / "old" / AGENT_DIR / SUMMARY).read_text())
     assert old["dagger_unrecorded_before_step"] == 8 and old["resumed_at_steps"] == [8]
     assert old["dagger_from_step"] == 8  # the first DAgger step it saw, flagged as counting only steps 8 on
+    # The flag lives in the checkpoint's record, so a later resume of that run keeps it.
+    assert json.loads(torch.load(tmp_path / "old" / WORK_DIR / "checkpoint.pt", weights_only=True)["record"]) == {
+        "dagger_from": 8, "resumed_at": [8], "unrecorded_before": 8}
 
 
 def test_a_finished_agent_is_reused_not_retrained(toy_run, monkeypatch, capsys):

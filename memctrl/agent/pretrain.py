@@ -117,9 +117,9 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
     )
     step, losses, elapsed, history = 0, [], 0.0, []
     # What a resumed run must not forget about its earlier parts: where DAgger began, and where it resumed.
-    # A checkpoint from before this record leaves the first DAgger step of its steps unknown (None).
+    # A checkpoint from before this record leaves DAgger unknown for its steps: "unrecorded_before" says so, and
+    # is kept through later resumes.
     record: dict[str, Any] = {"dagger_from": None, "resumed_at": []}
-    unrecorded_before = None
     if checkpoint.is_file():
         state = load_checkpoint(checkpoint, STAGE)
         _check_settings(state.get("settings"), settings, checkpoint, "resumed")
@@ -127,10 +127,7 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         optimizer.load_state_dict(state["optimizer"])
         step, losses, elapsed = int(state["step"]), list(state["losses"]), float(state["elapsed"])
         history = json.loads(state["history"])
-        if "record" in state:
-            record = json.loads(state["record"])
-        else:
-            unrecorded_before = step
+        record = json.loads(state["record"]) if "record" in state else {**record, "unrecorded_before": step}
         record["resumed_at"].append(step)
         print(f"[pretrain] resuming at step {step} of {cfg.steps} from {checkpoint}")
     print(
@@ -202,8 +199,8 @@ def pretrain(cfg: Any, output_dir: Path, *, seed: int, progress: bool = True) ->
         "torch_threads": cfg.torch_threads,
         "settings": json.dumps(settings, sort_keys=True),  # what _check_settings compares on reuse
     }
-    if unrecorded_before is not None:
-        summary["dagger_unrecorded_before_step"] = unrecorded_before  # dagger_from_step counts only the steps after
+    if "unrecorded_before" in record:  # dagger_from_step counts only the steps after it
+        summary["dagger_unrecorded_before_step"] = record["unrecorded_before"]
     staging = output_dir / f".{AGENT_DIR}.tmp"
     shutil.rmtree(staging, ignore_errors=True)
     _save_dir(model, staging)
